@@ -1,0 +1,48 @@
+//! The command line: one subcommand per job, each in its own file; this module only parses and
+//! dispatches.
+
+mod episodes;
+mod gen_dataset;
+mod render;
+mod scene;
+
+use anyhow::Result;
+use clap::{Parser, Subcommand};
+
+#[derive(Parser)]
+#[command(name = "uvonav", version, about = "GPS-free PointGoal navigation: simulator, unsupervised VO, action integration, policy")]
+struct Cli {
+    #[command(subcommand)]
+    command: Command,
+}
+
+#[derive(Subcommand)]
+enum Command {
+    /// Render RGB, depth and a top-down map of a scene at a pose or an episode start.
+    Render(render::Args),
+    /// Generate the VO dataset: expert trajectories with noisy actuation, chunked and checksummed.
+    GenDataset(gen_dataset::Args),
+    /// Generate PointNav-v1 episode files (habitat json.gz) for a split.
+    GenEpisodes(episodes::Args),
+    /// Inspect or export scenes.
+    Scene(scene::Args),
+}
+
+pub fn run() -> Result<()> {
+    match Cli::parse().command {
+        Command::Render(a) => render::run(a),
+        Command::GenDataset(a) => gen_dataset::run(a),
+        Command::GenEpisodes(a) => episodes::run(a),
+        Command::Scene(a) => scene::run(a),
+    }
+}
+
+/// Parses `WxH`, e.g. `256x256`.
+pub(crate) fn parse_res(s: &str) -> Result<(usize, usize), String> {
+    let (w, h) = s.split_once(['x', 'X']).ok_or_else(|| format!("'{s}': expected WxH, e.g. 341x192"))?;
+    let (w, h): (usize, usize) = (w.parse().map_err(|e| format!("width '{w}': {e}"))?, h.parse().map_err(|e| format!("height '{h}': {e}"))?);
+    if w == 0 || h == 0 || w > 4096 || h > 4096 {
+        return Err(format!("'{s}': width and height must be in 1..=4096"));
+    }
+    Ok((w, h))
+}

@@ -1,0 +1,116 @@
+//! `uvonav render`: RGB, depth (colour-mapped and 16-bit millimetres) and a top-down map of a
+//! scene, at a given pose or at the start of a (sampled or given) episode.
+
+use crate::viz::{self, TopDown};
+use anyhow::{bail, Context, Result};
+use clap::Parser;
+use glam::Vec3;
+use sim::agent::{Action, AgentState};
+use sim::env::{move_agent, EnvConfig, SceneAssets};
+use sim::nav::{GeodesicField, ShortestPathFollower};
+use sim::noise::actuation::ActuationNoise;
+use sim::render::CameraSpec;
+use sim::rng::Rng;
+use sim::task::episode::{read_episodes, sample_episodes, Episode, EpisodeRules};
+use std::path::PathBuf;
+
+#[derive(Parser)]
+pub struct Args {
+    /// `val/3` (split/index) or a `.glb`/`.gltf`/`.obj` path.
+    #[arg(long, default_value = "val/0")]
+    scene: String,
+    /// Agent pose `x,z,yaw_deg` in habitat's world frame (feet on the floor under (x, z)).
+    #[arg(long, allow_hyphen_values = true)]
+    pose: Option<String>,
+    /// A PointNav-v1 episode file; renders the episode `--episode-id` of it.
+    #[arg(long)]
+    episodes: Option<PathBuf>,
+    #[arg(long, default_value = "0")]
+    episode_id: String,
+    #[arg(long, default_value = "341x192", value_parser = super::parse_res)]
+    res: (usize, usize),
+    #[arg(long, default_value_t = 70.0)]
+    hfov: f32,
+    #[arg(long, default_value = "out/render")]
+    out: PathBuf,
+    #[arg(long)]
+    z_up: bool,
+}
+
+pub fn run(a: Args) -> Result<()> {
+    let scene = crate::scenes::load(&a.scene, a.z_up)?;
+    let name = scene.name.clone();
+    let assets = SceneAssets::new(scene, Default::default(), Default::default())?;
+    std::fs::create_dir_all(&a.out).with_context(|| format!("creating {}", a.out.display()))?;
+    let (state, episode) = match (&a.pose, &a.episodes) {
+        (Some(p), _) => (parse_pose(p, &assets)?, None),
+        (None, Some(f)) => {
+            let file = read_episodes(f)?;
+            let e = file.episodes.into_iter().find(|e| e.episode_id == a.episode_id).with_context(|| format!("{}: no episode '{}'", f.display(), a.episode_id))?;
+            (e.start_state(), Some(e))
+        }
+        (None, None) => {
+            let mut rng = Rng::new(0);
+            let e = sample_episodes(&assets.grid, &name, 1, &EpisodeRules::default(), &mut rng)?.remove(0);
+            (e.start_state(), Some(e))
+        }
+    };
+    let cam = CameraSpec { hfov_deg: a.hfov, ..CameraSpec::new(a.res.0, a.res.1) };
+    let f = assets.renderer.render(&cam, &cam.pose_of(&state));
+    viz::save_rgb(&f.rgb, f.width, f.height, &a.out.join("rgb.png"))?;
+    viz::save_depth_color(&f.depth_m, f.width, f.height, sim::render::MAX_DEPTH_M, &a.out.join("depth.png"))?;
+    viz::save_depth_mm16(&f.depth_m, f.width, f.height, &a.out.join("depth_mm.png"))?;
+    let map = draw_map(&assets, &state, episode.as_ref())?;
+    map.save(&a.out.join("map.png"))?;
+    println!(
+        "{}: {} triangles; pose x={:.3} z={:.3} yaw={:.1} deg; wrote rgb.png, depth.png, depth_mm.png, map.png to {}",
+        name,
+        assets.scene.triangle_count(),
+        state.position.x,
+        state.position.z,
+        state.yaw_rad.to_degrees(),
+        a.out.display()
+    );
+    Ok(())
+}
+
+fn parse_pose(s: &str, assets: &SceneAssets) -> Result<AgentState> {
+    let v: Vec<f32> = s.split(',').map(|t| t.trim().parse::<f32>()).collect::<Result<_, _>>().with_context(|| format!("--pose '{s}': expected x,z,yaw_deg"))?;
+    let [x, z, yaw] = v[..] else { bail!("--pose '{s}': expected three numbers x,z,yaw_deg") };
+    if !(x.is_finite() && z.is_finite() && yaw.is_finite()) {
+        bail!("--pose '{s}': values must be finite");
+    }
+    let top = assets.grid.floor_y + 1.0;
+    let y = assets.world.floor_below(Vec3::new(x, top, z), 3.0).with_context(|| format!("--pose '{s}': no floor under x={x}, z={z}"))?;
+    Ok(AgentState::new(Vec3::new(x, y, z), yaw.to_radians()))
+}
+
+/// The map: geodesic field to the goal, the geodesic path, the noiseless expert's path, start, goal.
+fn draw_map(assets: &SceneAssets, state: &AgentState, episode: Option<&Episode>) -> Result<TopDown> {
+    let Some(e) = episode else {
+        let mut m = TopDown::new(&assets.grid, None, 800);
+        m.agent(state.position, state.yaw_rad, [40, 170, 60]);
+        return Ok(m);
+    };
+    let goal = e.goal_position();
+    let field = GeodesicField::compute(&assets.grid, goal);
+    let mut m = TopDown::new(&assets.grid, Some(&field), 800);
+    m.polyline(&field.path(state.position), [250, 250, 250]);
+    let env = EnvConfig { actuation: ActuationNoise::noiseless(), ..Default::default() };
+    let expert = ShortestPathFollower::default();
+    let mut s = *state;
+    let mut path = vec![s.position];
+    let mut rng = Rng::new(0);
+    for _ in 0..env.max_steps {
+        let a = expert.next_action(&field, &assets.world, &s);
+        if a == Action::Stop {
+            break;
+        }
+        move_agent(&assets.world, &env, &mut s, a, &mut rng);
+        path.push(s.position);
+    }
+    m.polyline(&path, [30, 60, 220]);
+    m.disc(goal, 0.36, [220, 40, 40]);
+    m.agent(state.position, state.yaw_rad, [40, 170, 60]);
+    Ok(m)
+}

@@ -1,0 +1,51 @@
+//! A progress line on stderr for long work: count, rate and time left, redrawn at most 4x a second.
+
+use std::io::Write;
+use std::time::{Duration, Instant};
+
+pub struct Progress {
+    what: &'static str,
+    total: usize,
+    start: Instant,
+    last: Instant,
+}
+
+impl Progress {
+    pub fn new(what: &'static str, total: usize) -> Self {
+        let now = Instant::now();
+        Self { what, total, start: now, last: now - Duration::from_secs(1) }
+    }
+
+    pub fn update(&mut self, done: usize) {
+        if self.last.elapsed() < Duration::from_millis(250) && done < self.total {
+            return;
+        }
+        self.last = Instant::now();
+        let secs = self.start.elapsed().as_secs_f64().max(1e-9);
+        let rate = done as f64 / secs;
+        let eta = if rate > 0.0 { (self.total.saturating_sub(done)) as f64 / rate } else { f64::NAN };
+        let width = 30;
+        let filled = (width * done).checked_div(self.total).unwrap_or(width).min(width);
+        eprint!(
+            "\r[{}{}] {done}/{} {} | {rate:.1}/s | elapsed {} | eta {}   ",
+            "#".repeat(filled),
+            "-".repeat(width - filled),
+            self.total,
+            self.what,
+            hms(secs),
+            if eta.is_finite() { hms(eta) } else { "?".into() }
+        );
+        std::io::stderr().flush().ok();
+    }
+
+    pub fn finish(&mut self, done: usize) {
+        self.last = Instant::now() - Duration::from_secs(1);
+        self.update(done);
+        eprintln!();
+    }
+}
+
+fn hms(s: f64) -> String {
+    let s = s.round() as u64;
+    format!("{}:{:02}:{:02}", s / 3600, s / 60 % 60, s % 60)
+}
