@@ -12,6 +12,8 @@ use glam::{Vec2, Vec3};
 /// one forward step (collision sweep included) and estimates the actions still needed
 /// (`|k|` turns + the step + remaining distance in steps + the turns then needed to face the path).
 /// Those estimates belong to absolute headings, so after a turn the same heading stays the best.
+/// In open space this walks once the heading is within about 1.5 turn steps of the path and
+/// turns otherwise; steps cut short below half a step are never taken, shorter cuts rarely.
 #[derive(Clone, Debug)]
 pub struct ShortestPathFollower {
     /// Stop once the geodesic distance is below this (success radius 0.36 m minus a margin).
@@ -22,7 +24,11 @@ pub struct ShortestPathFollower {
 
 impl Default for ShortestPathFollower {
     fn default() -> Self {
-        Self { stop_radius_m: 0.2, forward_step_m: 0.25, turn_step_rad: 10f32.to_radians() }
+        Self {
+            stop_radius_m: 0.2,
+            forward_step_m: 0.25,
+            turn_step_rad: 10f32.to_radians(),
+        }
     }
 }
 
@@ -31,7 +37,7 @@ const HEADING_SLACK_RAD: f32 = 0.01;
 
 /// Extra cost (in actions) of a step that ends against an obstacle: such steps are taken only
 /// when they save about that much, since the expert should rarely bump into things.
-const CONTACT_PENALTY: f32 = 0.5;
+const CONTACT_PENALTY: f32 = 1.0;
 
 /// The yaw that faces the x/z direction `dir` (yaw 0 faces -Z, positive turns left).
 fn yaw_of(dir: Vec2) -> f32 {
@@ -39,14 +45,20 @@ fn yaw_of(dir: Vec2) -> f32 {
 }
 
 impl ShortestPathFollower {
-    pub fn next_action(&self, field: &GeodesicField, world: &CollisionWorld, state: &AgentState) -> Action {
-        let Some((d, _)) = field.descent(state.position) else { return Action::Stop };
+    pub fn next_action(
+        &self,
+        field: &GeodesicField,
+        world: &CollisionWorld,
+        state: &AgentState,
+    ) -> Action {
+        let Some((d, _)) = field.descent(state.position) else {
+            return Action::Stop;
+        };
         if d < self.stop_radius_m {
             return Action::Stop;
         }
-        let turn = self.turn_step_rad.max(1e-3);
+        let (step, turn) = self.steps();
         let max_k = (std::f32::consts::PI / turn - 1e-4).ceil() as i64;
-        let step = self.forward_step_m.max(1e-3);
         let mut best: Option<(f32, i64)> = None;
         for m in 0..=max_k {
             // No heading m turns away can cost less than m turns plus a full unhindered step.
@@ -58,11 +70,16 @@ impl ShortestPathFollower {
                 if k == -max_k && (2.0 * max_k as f32 * turn - std::f32::consts::TAU).abs() < 1e-4 {
                     continue; // the same heading as +max_k
                 }
-                let Some(cost) = self.heading_cost(field, world, state.position, state.yaw_rad + k as f32 * turn) else {
+                let Some(cost) = self.heading_cost(
+                    field,
+                    world,
+                    state.position,
+                    state.yaw_rad + k as f32 * turn,
+                ) else {
                     continue;
                 };
                 let total = k.abs() as f32 + cost;
-                if best.map_or(true, |b| total < b.0 - 1e-4) {
+                if best.is_none_or(|b| total < b.0 - 1e-4) {
                     best = Some((total, k));
                 }
             }
@@ -78,13 +95,25 @@ impl ShortestPathFollower {
         Action::TurnLeft
     }
 
+    /// Forward step (m) and turn step (rad), kept away from zero.
+    fn steps(&self) -> (f32, f32) {
+        (self.forward_step_m.max(1e-3), self.turn_step_rad.max(1e-3))
+    }
+
     /// Estimated actions after facing `yaw`: one forward step plus what remains from where it ends.
     /// None when the step would be cut short to under half a step; a shorter cut costs extra.
-    fn heading_cost(&self, field: &GeodesicField, world: &CollisionWorld, from: Vec3, yaw: f32) -> Option<f32> {
+    fn heading_cost(
+        &self,
+        field: &GeodesicField,
+        world: &CollisionWorld,
+        from: Vec3,
+        yaw: f32,
+    ) -> Option<f32> {
+        let (step, turn) = self.steps();
         let facing = AgentState::new(from, yaw).forward();
-        let moved = world.sweep(from, from + facing * self.forward_step_m);
+        let moved = world.sweep(from, from + facing * step);
         let travelled = (moved.position - from).length();
-        if moved.collided && travelled < 0.5 * self.forward_step_m {
+        if moved.collided && travelled < 0.5 * step {
             return None;
         }
         let penalty = if moved.collided { CONTACT_PENALTY } else { 0.0 };
@@ -94,13 +123,13 @@ impl ShortestPathFollower {
         }
         let turns = dir.map_or(0.0, |dir| {
             let err = wrap_angle(yaw_of(dir) - yaw).abs();
-            let tol = 0.5 * self.turn_step_rad + HEADING_SLACK_RAD;
+            let tol = 0.5 * turn + HEADING_SLACK_RAD;
             // Fractional on purpose: the heading error only grows while walking off the bearing, so
             // a whole-turn estimate makes the expert zig-zag (turn every other step) around a
             // bearing halfway between two headings; this one turns once the debt nears a turn.
-            (err - tol).max(0.0) / self.turn_step_rad
+            (err - tol).max(0.0) / turn
         });
-        Some(1.0 + penalty + d / self.forward_step_m + turns)
+        Some(1.0 + penalty + d / step + turns)
     }
 }
 
@@ -111,7 +140,11 @@ mod tests {
     use crate::nav::{NavGrid, NavGridParams};
 
     /// Drives the expert without noise; returns the actions taken and the final state.
-    fn drive(field: &GeodesicField, world: &CollisionWorld, mut s: AgentState) -> (Vec<Action>, AgentState) {
+    fn drive(
+        field: &GeodesicField,
+        world: &CollisionWorld,
+        mut s: AgentState,
+    ) -> (Vec<Action>, AgentState) {
         let f = ShortestPathFollower::default();
         let mut actions = Vec::new();
         while actions.len() < 500 {
@@ -121,7 +154,11 @@ mod tests {
                 Action::Stop => break,
                 Action::MoveForward => {
                     let m = world.sweep(s.position, s.position + s.forward() * f.forward_step_m);
-                    assert!(!m.collided, "the expert walked into something at {}", s.position);
+                    assert!(
+                        !m.collided,
+                        "the expert walked into something at {}",
+                        s.position
+                    );
                     s.position = m.position;
                 }
                 Action::TurnLeft => s.yaw_rad += f.turn_step_rad,
@@ -140,7 +177,10 @@ mod tests {
         let goal = Vec3::new(3.0, 0.0, 5.0);
         let field = GeodesicField::compute(&grid, goal);
         let f = ShortestPathFollower::default();
-        for (start, yaw) in [(Vec3::new(3.0, 0.0, 1.0), -std::f32::consts::FRAC_PI_2), (Vec3::new(2.6, 0.0, 0.8), 0.3)] {
+        for (start, yaw) in [
+            (Vec3::new(3.0, 0.0, 1.0), -std::f32::consts::FRAC_PI_2),
+            (Vec3::new(2.6, 0.0, 0.8), 0.3),
+        ] {
             let s0 = AgentState::new(start, yaw);
             let (actions, end) = drive(&field, &w, s0);
             assert_eq!(actions.last(), Some(&Action::Stop), "{actions:?}");
@@ -149,10 +189,25 @@ mod tests {
             let d0 = field.distance(start);
             let dir = field.descent_direction(start).unwrap();
             let err = wrap_angle(yaw_of(dir) - yaw).abs();
-            let turns = ((err - 0.5 * f.turn_step_rad) / f.turn_step_rad).ceil().max(0.0);
+            let turns = ((err - 0.5 * f.turn_step_rad) / f.turn_step_rad)
+                .ceil()
+                .max(0.0);
             let optimum = ((d0 - 0.36) / f.forward_step_m).ceil() + turns + 1.0;
-            assert!((actions.len() as f32) < 2.0 * optimum, "{} actions, optimum >= {optimum}", actions.len());
-            let flips = actions.windows(2).filter(|p| matches!(p, [Action::TurnLeft, Action::TurnRight] | [Action::TurnRight, Action::TurnLeft])).count();
+            assert!(
+                (actions.len() as f32) < 2.0 * optimum,
+                "{} actions, optimum >= {optimum}",
+                actions.len()
+            );
+            let flips = actions
+                .windows(2)
+                .filter(|p| {
+                    matches!(
+                        p,
+                        [Action::TurnLeft, Action::TurnRight]
+                            | [Action::TurnRight, Action::TurnLeft]
+                    )
+                })
+                .count();
             assert_eq!(flips, 0, "left-right oscillation: {actions:?}");
         }
     }
@@ -164,62 +219,31 @@ mod tests {
         let grid = NavGrid::build(&w, scene.aabb(), &NavGridParams::default()).unwrap();
         let f = ShortestPathFollower::default();
         let field = GeodesicField::compute(&grid, Vec3::new(2.0, 0.0, 2.0));
-        assert_eq!(f.next_action(&field, &w, &AgentState::new(Vec3::new(2.1, 0.0, 2.05), 1.0)), Action::Stop);
+        assert_eq!(
+            f.next_action(&field, &w, &AgentState::new(Vec3::new(2.1, 0.0, 2.05), 1.0)),
+            Action::Stop
+        );
         // Facing the goal 1 m ahead (-Z): forward; goal to the left (-X): turn left.
-        assert_eq!(f.next_action(&field, &w, &AgentState::new(Vec3::new(2.0, 0.0, 3.0), 0.0)), Action::MoveForward);
-        assert_eq!(f.next_action(&field, &w, &AgentState::new(Vec3::new(3.0, 0.0, 2.0), 0.0)), Action::TurnLeft);
-        assert_eq!(f.next_action(&field, &w, &AgentState::new(Vec3::new(1.0, 0.0, 2.0), 0.0)), Action::TurnRight);
+        assert_eq!(
+            f.next_action(&field, &w, &AgentState::new(Vec3::new(2.0, 0.0, 3.0), 0.0)),
+            Action::MoveForward
+        );
+        assert_eq!(
+            f.next_action(&field, &w, &AgentState::new(Vec3::new(3.0, 0.0, 2.0), 0.0)),
+            Action::TurnLeft
+        );
+        assert_eq!(
+            f.next_action(&field, &w, &AgentState::new(Vec3::new(1.0, 0.0, 2.0), 0.0)),
+            Action::TurnRight
+        );
         let nowhere = GeodesicField::compute(&grid, Vec3::new(20.0, 0.0, 2.0));
-        assert_eq!(f.next_action(&nowhere, &w, &AgentState::new(Vec3::new(2.0, 0.0, 3.0), 0.0)), Action::Stop);
-    }
-}
-#[cfg(test)]
-mod probe_tmp5 {
-    use super::*;
-    use crate::nav::test_scenes::{room, world};
-    use crate::nav::{NavGrid, NavGridParams};
-    use crate::rng::Rng;
-    #[test]
-    fn probe_tmp5() {
-        let fo = ShortestPathFollower::default();
-        let (mut succ, mut total, mut coll, mut ratio_sum, mut worst) = (0, 0, 0, 0.0, 0.0f32);
-        for seed in 0..6u64 {
-            let mut rng = Rng::new(seed);
-            let boxes: Vec<(Vec3, Vec3)> = (0..12).map(|_| {
-                let (x, z) = (rng.range(0.0, 7.0) as f32, rng.range(0.0, 7.0) as f32);
-                let (w, d) = (rng.range(0.1, 1.5) as f32, rng.range(0.1, 1.5) as f32);
-                (Vec3::new(x, 0.0, z), Vec3::new(x + w, 1.0, z + d)) }).collect();
-            let scene = room(0.0, 0.0, 8.0, 8.0, &boxes);
-            let w = world(&scene);
-            let grid = NavGrid::build(&w, scene.aabb(), &NavGridParams::default()).unwrap();
-            for _ in 0..30 {
-                let goal = grid.sample_navigable(&mut rng).unwrap();
-                let start = grid.sample_navigable(&mut rng).unwrap();
-                let f = GeodesicField::compute(&grid, goal);
-                let d0 = f.distance(start);
-                if !d0.is_finite() || d0 < 1.0 { continue; }
-                let mut s = AgentState::new(start, rng.range(0.0, 6.28) as f32);
-                let mut n = 0; let mut stopped = false; let mut acts = String::new();
-                let noisy = seed % 2 == 1;
-                while n < 500 { n += 1;
-                    let a = fo.next_action(&f, &w, &s);
-                    if false { let (dd, dir) = f.descent(s.position).unwrap(); let dir = dir.unwrap(); println!("  {a:?} pos {:.3} {:.3} yaw {:.1} d {dd:.3} err {:.1} free-fwd {}", s.position.x, s.position.z, s.yaw_rad.to_degrees(), wrap_angle(yaw_of(dir) - s.yaw_rad).to_degrees(), !w.sweep(s.position, s.position + s.forward()*0.25).collided); }
-                    acts.push(match a { Action::Stop => 'S', Action::MoveForward => 'F', Action::TurnLeft => 'L', Action::TurnRight => 'R' });
-                    match a { Action::Stop => { stopped = true; break }, Action::MoveForward => {
-                        let mut fwd = s.forward() * 0.25;
-                        if noisy { fwd += s.right() * (rng.normal() as f32 * 0.04); }
-                        let m = w.sweep(s.position, s.position + fwd); if m.collided { coll += 1; if !noisy { println!("CLEAN COLLISION"); } } s.position = m.position;
-                        if noisy { s.yaw_rad += rng.normal() as f32 * 0.05; } }
-                    Action::TurnLeft => s.yaw_rad += fo.turn_step_rad + if noisy { rng.normal() as f32 * 0.05 } else { 0.0 },
-                    Action::TurnRight => s.yaw_rad -= fo.turn_step_rad + if noisy { rng.normal() as f32 * 0.05 } else { 0.0 } } }
-                total += 1;
-                let ok = stopped && f.distance(s.position) < 0.36;
-                if ok { succ += 1; }
-                let r = n as f32 / ((d0 - 0.36) / 0.25 + 1.0);
-                ratio_sum += r; worst = worst.max(r);
-                if !ok || r > 1.8 { println!("seed {seed} noisy {noisy} d0 {d0:.2} steps {n} ok {ok} end d {:.2}: {acts}", f.distance(s.position)); }
-            }
-        }
-        println!("success {succ}/{total} collisions {coll} mean ratio {:.3} worst {worst:.2}", ratio_sum / total as f32);
+        assert_eq!(
+            f.next_action(
+                &nowhere,
+                &w,
+                &AgentState::new(Vec3::new(2.0, 0.0, 3.0), 0.0)
+            ),
+            Action::Stop
+        );
     }
 }

@@ -1,6 +1,5 @@
-//! Geodesic distance fields over the navigation grid: an any-angle Dijkstra (lazy Theta*) whose
-//! cells remember the last path vertex they see (a cell centre or an obstacle corner), so
-//! distances are exact in open space and taut around corners, and paths are polylines.
+//! Geodesic distance fields over the navigation grid: any-angle Dijkstra (lazy Theta*) over cell
+//! centres and obstacle corners, exact in open space and taut around corners; shortest paths.
 
 mod propagate;
 
@@ -16,6 +15,8 @@ const GOAL: u32 = u32::MAX - 1;
 const GOAL_SNAP_M: f32 = 0.5;
 /// A query point with no reached cell around it looks this many cells further out.
 const QUERY_SNAP_CELLS: f32 = 2.0;
+/// How far (cells) a query point on a blocked cell may look for free cells towards a vertex.
+const BAND_ESCAPE_CELLS: f32 = 2.0;
 
 /// Geodesic distance in metres from every navigable cell to one goal.
 ///
@@ -39,7 +40,11 @@ pub struct GeodesicField {
 
 impl std::fmt::Debug for GeodesicField {
     fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
-        let reached = self.cell_distances_m().iter().filter(|d| d.is_finite()).count();
+        let reached = self
+            .cell_distances_m()
+            .iter()
+            .filter(|d| d.is_finite())
+            .count();
         f.debug_struct("GeodesicField")
             .field("goal", &self.goal)
             .field("cells", &(self.mask.nx, self.mask.nz))
@@ -67,7 +72,8 @@ impl GeodesicField {
         let start = if q.is_finite() && f.mask.free(own.0, own.1) {
             Some((f.cell_index(own.0, own.1), q))
         } else {
-            f.nearest_free(q, GOAL_SNAP_M / f.cell_m, |_| true).map(|c| (c, f.cell_pos(c)))
+            f.nearest_free(q, GOAL_SNAP_M / f.cell_m, |_| true)
+                .map(|c| (c, f.cell_pos(c)))
         };
         if let Some((cell, at)) = start {
             f.source = Some((at, f.height[cell]));
@@ -78,7 +84,8 @@ impl GeodesicField {
 
     /// Geodesic distance from `p` to the goal in metres; `f32::INFINITY` if unreachable.
     pub fn distance(&self, p: Vec3) -> f32 {
-        self.best_vertex(self.to_grid(p)).map_or(f32::INFINITY, |b| b.0)
+        self.best_vertex(self.to_grid(p))
+            .map_or(f32::INFINITY, |b| b.0)
     }
 
     /// Distance to the goal and the unit x/z direction (`Vec2(x, z)`) in which it falls fastest:
@@ -102,7 +109,9 @@ impl GeodesicField {
     /// Starts with `start` and ends at the (snapped) goal; empty when the goal is unreachable.
     pub fn path(&self, start: Vec3) -> Vec<Vec3> {
         let q = self.to_grid(start);
-        let Some((_, mut v)) = self.best_vertex(q) else { return Vec::new() };
+        let Some((_, mut v)) = self.best_vertex(q) else {
+            return Vec::new();
+        };
         let n = self.height.len();
         let mut points = vec![start];
         for _ in 0..=self.parent.len() {
@@ -113,7 +122,11 @@ impl GeodesicField {
                     v if (v as usize) < n => self.height[v as usize],
                     _ => self.floor_y,
                 };
-                points.push(Vec3::new(self.origin.x + p.x * self.cell_m, y, self.origin.y + p.y * self.cell_m));
+                points.push(Vec3::new(
+                    self.origin.x + p.x * self.cell_m,
+                    y,
+                    self.origin.y + p.y * self.cell_m,
+                ));
             }
             if v == GOAL {
                 break;
@@ -169,7 +182,10 @@ impl GeodesicField {
         }
         let (nx, nz) = (self.mask.nx as i64, self.mask.nz as i64);
         let lo = |v: f32| ((v - radius).floor() as i64).max(0);
-        let (i1, j1) = (((q.x + radius).ceil() as i64).min(nx - 1), ((q.y + radius).ceil() as i64).min(nz - 1));
+        let (i1, j1) = (
+            ((q.x + radius).ceil() as i64).min(nx - 1),
+            ((q.y + radius).ceil() as i64).min(nz - 1),
+        );
         let mut best = None;
         let mut best_d = radius;
         for j in lo(q.y)..=j1 {
@@ -184,6 +200,26 @@ impl GeodesicField {
         best
     }
 
+    /// Sight from a query point to a vertex. A point on a blocked cell (an agent pressed against an
+    /// obstacle stands a little inside the grid's inflated band) sees from where the segment first
+    /// reaches a free cell, within `BAND_ESCAPE_CELLS`; otherwise it would only see its neighbours.
+    fn sees_from(&self, q: Vec2, v: Vec2) -> bool {
+        if self.mask.free(q.x.round() as i64, q.y.round() as i64) {
+            return self.mask.line_of_sight(q, v, false);
+        }
+        let len = q.distance(v);
+        let dir = (v - q) / len.max(1e-6);
+        let mut t = 0.0;
+        while t < len.min(BAND_ESCAPE_CELLS) {
+            t += 0.25;
+            let p = q + dir * t.min(len);
+            if self.mask.free(p.x.round() as i64, p.y.round() as i64) {
+                return self.mask.line_of_sight(p, v, true);
+            }
+        }
+        false
+    }
+
     /// Distance at grid point `q` and the vertex it goes through: the best, over the reached cells
     /// around `q`, of that cell's vertex (when in sight of `q`) or the cell centre itself.
     fn best_vertex(&self, q: Vec2) -> Option<(f32, u32)> {
@@ -193,7 +229,7 @@ impl GeodesicField {
         }
         let (i0, j0) = (q.x.floor() as i64, q.y.floor() as i64);
         let mut best: Option<(f32, u32)> = None;
-        let better = |best: &Option<(f32, u32)>, d: f32| best.map_or(true, |b| d < b.0);
+        let better = |best: &Option<(f32, u32)>, d: f32| best.is_none_or(|b| d < b.0);
         for (i, j) in [(i0, j0), (i0 + 1, j0), (i0, j0 + 1), (i0 + 1, j0 + 1)] {
             if !self.mask.free(i, j) {
                 continue;
@@ -205,7 +241,7 @@ impl GeodesicField {
             let v = self.parent[c];
             let vp = self.vertex_pos(v);
             let via = self.vertex_dist(v) + vp.distance(q) * self.cell_m;
-            if better(&best, via) && self.mask.line_of_sight(q, vp, false) {
+            if better(&best, via) && self.sees_from(q, vp) {
                 best = Some((via, v));
             }
             let direct = self.dist_m[c] + self.cell_pos(c).distance(q) * self.cell_m;
@@ -215,7 +251,10 @@ impl GeodesicField {
         }
         if best.is_none() {
             let c = self.nearest_free(q, QUERY_SNAP_CELLS + 1.5, |c| self.dist_m[c].is_finite())?;
-            best = Some((self.dist_m[c] + self.cell_pos(c).distance(q) * self.cell_m, c as u32));
+            best = Some((
+                self.dist_m[c] + self.cell_pos(c).distance(q) * self.cell_m,
+                c as u32,
+            ));
         }
         best
     }

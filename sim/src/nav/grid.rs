@@ -53,22 +53,32 @@ const FLOOR_BIN_M: f32 = 0.02;
 
 impl NavGrid {
     /// Builds the grid of the scene's main floor level. Errors when no cell is navigable.
-    pub fn build(world: &CollisionWorld, bounds: Aabb, params: &NavGridParams) -> Result<NavGrid, crate::SimError> {
+    pub fn build(
+        world: &CollisionWorld,
+        bounds: Aabb,
+        params: &NavGridParams,
+    ) -> Result<NavGrid, crate::SimError> {
         let invalid = |msg: String| crate::SimError::Invalid(format!("navigation grid: {msg}"));
         if bounds.is_empty() || !bounds.min.is_finite() || !bounds.max.is_finite() {
             return Err(invalid("the scene bounds are empty".into()));
         }
-        if !(params.cell_m > 1e-3) {
-            return Err(invalid(format!("cell size {} m is too small", params.cell_m)));
+        if params.cell_m.is_nan() || params.cell_m <= 1e-3 {
+            return Err(invalid(format!(
+                "cell size {} m is too small",
+                params.cell_m
+            )));
         }
         let cell_m = params.cell_m;
         let body = world.body();
-        let floor_y = find_floor_level(world, bounds).ok_or_else(|| invalid("no floor found in the scene".into()))?;
+        let floor_y = find_floor_level(world, bounds)
+            .ok_or_else(|| invalid("no floor found in the scene".into()))?;
         let size = bounds.max - bounds.min;
         let count = |extent: f32| ((extent / cell_m) - 1e-4).ceil().max(1.0) as usize;
         let (nx, nz) = (count(size.x), count(size.z));
-        if nx.saturating_mul(nz) > 64_000_000 {
-            return Err(invalid(format!("{nx} x {nz} cells is too many; use larger cells")));
+        if nx.saturating_mul(nz) > 16_000_000 {
+            return Err(invalid(format!(
+                "{nx} x {nz} cells is too many; use larger cells"
+            )));
         }
         let (origin_x, origin_z) = (bounds.min.x + 0.5 * cell_m, bounds.min.z + 0.5 * cell_m);
         // Cast from just above the agent's head: the first surface must be this level's floor, so
@@ -82,7 +92,10 @@ impl NavGrid {
                 let x = origin_x + ix as f32 * cell_m;
                 if let Some((t, n)) = world.raycast_normal(Vec3::new(x, top, z), -Vec3::Y, reach) {
                     let y = top - t;
-                    if n.y.abs() > 0.9 && (y - floor_y).abs() <= body.clearance_m && world.is_free(Vec3::new(x, y, z)) {
+                    if n.y.abs() > 0.9
+                        && (y - floor_y).abs() <= body.clearance_m
+                        && world.is_free(Vec3::new(x, y, z))
+                    {
                         *h = y;
                     }
                 }
@@ -100,9 +113,14 @@ impl NavGrid {
             island_radius_m: Vec::new(),
             navigable_cells: Vec::new(),
         };
-        grid.navigable_cells = (0..nx * nz).filter(|&i| !grid.height[i].is_nan()).map(|i| i as u32).collect();
+        grid.navigable_cells = (0..nx * nz)
+            .filter(|&i| !grid.height[i].is_nan())
+            .map(|i| i as u32)
+            .collect();
         if grid.navigable_cells.is_empty() {
-            return Err(invalid(format!("no navigable cell at the floor level y = {floor_y:.3} m")));
+            return Err(invalid(format!(
+                "no navigable cell at the floor level y = {floor_y:.3} m"
+            )));
         }
         grid.label_islands();
         Ok(grid)
@@ -118,14 +136,18 @@ impl NavGrid {
         let fx = ((p.x - self.origin_x) / self.cell_m).round();
         let fz = ((p.z - self.origin_z) / self.cell_m).round();
         let inside = fx >= 0.0 && fz >= 0.0 && (fx as usize) < self.nx && (fz as usize) < self.nz;
-        inside.then(|| (fx as usize, fz as usize))
+        inside.then_some((fx as usize, fz as usize))
     }
 
     /// World feet position of the centre of cell (ix, iz) (y = its floor, or the level's floor).
     pub fn cell_center(&self, ix: usize, iz: usize) -> Vec3 {
         let h = self.height[self.index(ix, iz)];
         let y = if h.is_nan() { self.floor_y } else { h };
-        Vec3::new(self.origin_x + ix as f32 * self.cell_m, y, self.origin_z + iz as f32 * self.cell_m)
+        Vec3::new(
+            self.origin_x + ix as f32 * self.cell_m,
+            y,
+            self.origin_z + iz as f32 * self.cell_m,
+        )
     }
 
     /// True when cell (ix, iz) exists and is navigable.
@@ -145,7 +167,8 @@ impl NavGrid {
 
     /// True when the agent can stand with its feet at `p` (x, z looked up; y ignored).
     pub fn is_navigable(&self, p: Vec3) -> bool {
-        self.cell_of(p).is_some_and(|(ix, iz)| self.is_cell_navigable(ix, iz))
+        self.cell_of(p)
+            .is_some_and(|(ix, iz)| self.is_cell_navigable(ix, iz))
     }
 
     /// Island (connected component) id of the cell under `p`, if navigable.
@@ -157,7 +180,10 @@ impl NavGrid {
 
     /// Radius in metres of an island (habitat: the island's extent from its centre).
     pub fn island_radius(&self, island: u32) -> f32 {
-        self.island_radius_m.get(island as usize).copied().unwrap_or(0.0)
+        self.island_radius_m
+            .get(island as usize)
+            .copied()
+            .unwrap_or(0.0)
     }
 
     /// A uniformly random navigable feet position (on the floor), or None if the grid is empty.
@@ -225,9 +251,14 @@ impl NavGrid {
             }
             let xz = |i: usize| ((i % nx) as f64, (i / nx) as f64);
             let n = members.len() as f64;
-            let (sx, sz) = members.iter().fold((0.0, 0.0), |(a, b), &i| (a + xz(i).0, b + xz(i).1));
+            let (sx, sz) = members
+                .iter()
+                .fold((0.0, 0.0), |(a, b), &i| (a + xz(i).0, b + xz(i).1));
             let (cx, cz) = (sx / n, sz / n);
-            let r2 = members.iter().map(|&i| (xz(i).0 - cx).powi(2) + (xz(i).1 - cz).powi(2)).fold(0.0, f64::max);
+            let r2 = members
+                .iter()
+                .map(|&i| (xz(i).0 - cx).powi(2) + (xz(i).1 - cz).powi(2))
+                .fold(0.0, f64::max);
             radii.push((r2.sqrt() * self.cell_m as f64) as f32);
         }
         self.island = island;
@@ -257,7 +288,11 @@ fn find_floor_level(world: &CollisionWorld, bounds: Aabb) -> Option<f32> {
                 let x = bounds.min.x + (c as f32 + 0.5) * spacing_m;
                 let (mut y, mut above) = (start_y, bounds.max.y);
                 for _ in 0..64 {
-                    let Some((t, n)) = world.raycast_normal(Vec3::new(x, y, z), -Vec3::Y, y - bottom_y) else { break };
+                    let Some((t, n)) =
+                        world.raycast_normal(Vec3::new(x, y, z), -Vec3::Y, y - bottom_y)
+                    else {
+                        break;
+                    };
                     let hy = y - t;
                     if n.y.abs() > 0.9 {
                         out.push((hy, above - hy >= body.height_m));
@@ -270,7 +305,11 @@ fn find_floor_level(world: &CollisionWorld, bounds: Aabb) -> Option<f32> {
         })
         .collect();
     let roomy: Vec<f32> = hits.iter().filter(|h| h.1).map(|h| h.0).collect();
-    let heights = if roomy.is_empty() { hits.iter().map(|h| h.0).collect() } else { roomy };
+    let heights = if roomy.is_empty() {
+        hits.iter().map(|h| h.0).collect()
+    } else {
+        roomy
+    };
     if heights.is_empty() {
         return None;
     }
@@ -282,89 +321,20 @@ fn find_floor_level(world: &CollisionWorld, bounds: Aabb) -> Option<f32> {
         counts[bin(y)] += 1;
     }
     let w = ((body.clearance_m / FLOOR_BIN_M) as usize).max(1);
-    let score = |b: usize| counts[b.saturating_sub(w)..(b + w + 1).min(nbins)].iter().sum::<usize>();
+    let score = |b: usize| {
+        counts[b.saturating_sub(w)..(b + w + 1).min(nbins)]
+            .iter()
+            .sum::<usize>()
+    };
     let best = (0..nbins).max_by_key(|&b| (score(b), counts[b], std::cmp::Reverse(b)))?;
     let centre = bottom_y + (best as f32 + 0.5) * FLOOR_BIN_M;
-    let mut level: Vec<f32> = heights.into_iter().filter(|y| (y - centre).abs() <= body.clearance_m).collect();
+    let mut level: Vec<f32> = heights
+        .into_iter()
+        .filter(|y| (y - centre).abs() <= body.clearance_m)
+        .collect();
     level.sort_by(f32::total_cmp);
     level.get(level.len() / 2).copied()
 }
 
 #[cfg(test)]
-mod tests {
-    use super::*;
-    use crate::nav::test_scenes::{box_mesh, quad_y, room, scene_of, world};
-
-    fn grid_of(scene: &crate::scene::Scene) -> NavGrid {
-        NavGrid::build(&world(scene), scene.aabb(), &NavGridParams::default()).unwrap()
-    }
-
-    #[test]
-    fn empty_room_is_navigable_except_a_band_of_the_agent_radius_at_walls() {
-        let g = grid_of(&room(0.0, 0.0, 6.0, 6.0, &[]));
-        assert!(g.floor_y.abs() < 1e-4, "floor {}", g.floor_y);
-        // Bounds start at the walls' outside (-0.1), so centres sit at 0.025 + 0.05 k inside the
-        // room: 0.175 m from a wall is blocked, 0.225 m is free; 112 free centres per side.
-        for iz in 0..g.nz {
-            for ix in 0..g.nx {
-                let c = g.cell_center(ix, iz);
-                let inside = |v: f32| v > 0.18 && v < 6.0 - 0.18;
-                assert_eq!(g.is_cell_navigable(ix, iz), inside(c.x) && inside(c.z), "cell at {c}");
-            }
-        }
-        assert_eq!(g.navigable_count(), 112 * 112);
-        assert_eq!(g.island_count(), 1);
-        let r = g.island_radius(g.island_of(Vec3::new(3.0, 0.0, 3.0)).unwrap());
-        assert!((r - 0.5 * 5.55 * 2f32.sqrt()).abs() < 1e-3, "radius {r}");
-    }
-
-    #[test]
-    fn floor_level_is_the_largest_roomy_surface_not_a_table_or_the_ceiling_slab() {
-        let (y0, h) = (0.5, 2.5);
-        let mut meshes = vec![quad_y(-0.1, -0.1, 4.1, 4.1, y0, true)];
-        // A thick ceiling slab (its top is horizontal and as large as the floor, but has no room above).
-        meshes.push(box_mesh(Vec3::new(-0.1, y0 + h, -0.1), Vec3::new(4.1, y0 + h + 0.2, 4.1)));
-        for (a, b) in [((-0.1, -0.1), (0.0, 4.1)), ((4.0, -0.1), (4.1, 4.1)), ((0.0, -0.1), (4.0, 0.0)), ((0.0, 4.0), (4.0, 4.1))] {
-            meshes.push(box_mesh(Vec3::new(a.0, y0, a.1), Vec3::new(b.0, y0 + h, b.1)));
-        }
-        // A table on legs (a slab at 0.75 m): there is floor under it, but the agent does not fit.
-        meshes.push(box_mesh(Vec3::new(1.0, y0 + 0.7, 1.0), Vec3::new(3.0, y0 + 0.75, 2.0)));
-        let g = grid_of(&scene_of(meshes));
-        assert!((g.floor_y - y0).abs() < 1e-3, "floor {}", g.floor_y);
-        assert!(!g.is_navigable(Vec3::new(2.0, y0, 1.5)), "under the table");
-        assert!(g.is_navigable(Vec3::new(2.0, y0, 3.0)));
-        let (ix, iz) = g.cell_of(Vec3::new(2.0, y0, 3.0)).unwrap();
-        assert!((g.height[g.index(ix, iz)] - y0).abs() < 1e-4);
-        assert!((g.cell_center(ix, iz) - Vec3::new(2.0, y0, 3.0)).length() < 0.036);
-    }
-
-    #[test]
-    fn a_full_wall_makes_two_islands_with_their_own_radii() {
-        let wall = (Vec3::new(-0.05, 0.0, -3.0), Vec3::new(0.05, 2.5, 3.0));
-        let g = grid_of(&room(-3.0, -3.0, 3.0, 3.0, &[wall]));
-        assert_eq!(g.island_count(), 2);
-        let left = g.island_of(Vec3::new(-1.5, 0.0, 0.0)).unwrap();
-        let right = g.island_of(Vec3::new(1.5, 0.0, 0.0)).unwrap();
-        assert_ne!(left, right);
-        assert_eq!(g.island_of(Vec3::new(0.0, 0.0, 0.0)), None, "inside the wall");
-        // Free centres of the left room span x -2.775..-0.275 and z -2.775..2.775.
-        let expected = 0.5 * 2.5f32.hypot(5.55);
-        for id in [left, right] {
-            assert!((g.island_radius(id) - expected).abs() < 1e-3, "radius {}", g.island_radius(id));
-        }
-    }
-
-    #[test]
-    fn samples_are_navigable_on_the_floor_and_reproducible() {
-        let obstacle = (Vec3::new(2.0, 0.0, 2.0), Vec3::new(3.0, 1.0, 3.5));
-        let g = grid_of(&room(0.0, 0.0, 5.0, 5.0, &[obstacle]));
-        let w = world(&room(0.0, 0.0, 5.0, 5.0, &[obstacle]));
-        let (mut a, mut b) = (Rng::new(3), Rng::new(3));
-        for _ in 0..500 {
-            let p = g.sample_navigable(&mut a).unwrap();
-            assert_eq!(Some(p), g.sample_navigable(&mut b));
-            assert!(g.is_navigable(p) && w.is_free(p), "{p}");
-            assert!(p.y.abs() < 1e-4);
-        }
-    }
-}
+mod tests;

@@ -38,23 +38,42 @@ impl CellMask {
         for j in 0..nz as i64 {
             for i in 0..nx as i64 {
                 let k = j as usize * nx + i as usize;
-                let m = [at(&clear, i - 1, j), at(&clear, i - 1, j - 1), at(&clear, i, j - 1), at(&clear, i + 1, j - 1)];
+                let m = [
+                    at(&clear, i - 1, j),
+                    at(&clear, i - 1, j - 1),
+                    at(&clear, i, j - 1),
+                    at(&clear, i + 1, j - 1),
+                ];
                 clear[k] = clear[k].min(m.iter().min().unwrap().saturating_add(1));
             }
         }
         for j in (0..nz as i64).rev() {
             for i in (0..nx as i64).rev() {
                 let k = j as usize * nx + i as usize;
-                let m = [at(&clear, i + 1, j), at(&clear, i + 1, j + 1), at(&clear, i, j + 1), at(&clear, i - 1, j + 1)];
+                let m = [
+                    at(&clear, i + 1, j),
+                    at(&clear, i + 1, j + 1),
+                    at(&clear, i, j + 1),
+                    at(&clear, i - 1, j + 1),
+                ];
                 clear[k] = clear[k].min(m.iter().min().unwrap().saturating_add(1));
             }
         }
-        Self { nx, nz, free, clear }
+        Self {
+            nx,
+            nz,
+            free,
+            clear,
+        }
     }
 
     #[inline]
     pub fn free(&self, i: i64, j: i64) -> bool {
-        i >= 0 && j >= 0 && (i as usize) < self.nx && (j as usize) < self.nz && self.free[j as usize * self.nx + i as usize]
+        i >= 0
+            && j >= 0
+            && (i as usize) < self.nx
+            && (j as usize) < self.nz
+            && self.free[j as usize * self.nx + i as usize]
     }
 
     fn clearance(&self, p: Vec2) -> u16 {
@@ -112,11 +131,30 @@ impl CellMask {
         let (ie, je) = (ub.x.floor() as i64, ub.y.floor() as i64);
         let (mut ri, mut rj) = ((ie - i).abs(), (je - j).abs());
         let d = ub - ua;
-        let (si, sj) = (if d.x > 0.0 { 1 } else { -1 }, if d.y > 0.0 { 1 } else { -1 });
-        let tdx = if d.x != 0.0 { 1.0 / d.x.abs() } else { f32::INFINITY };
-        let tdy = if d.y != 0.0 { 1.0 / d.y.abs() } else { f32::INFINITY };
-        let mut tmx = if d.x > 0.0 { (i as f32 + 1.0 - ua.x) * tdx } else { (ua.x - i as f32) * tdx };
-        let mut tmy = if d.y > 0.0 { (j as f32 + 1.0 - ua.y) * tdy } else { (ua.y - j as f32) * tdy };
+        let (si, sj) = (
+            if d.x > 0.0 { 1 } else { -1 },
+            if d.y > 0.0 { 1 } else { -1 },
+        );
+        let tdx = if d.x != 0.0 {
+            1.0 / d.x.abs()
+        } else {
+            f32::INFINITY
+        };
+        let tdy = if d.y != 0.0 {
+            1.0 / d.y.abs()
+        } else {
+            f32::INFINITY
+        };
+        let mut tmx = if d.x > 0.0 {
+            (i as f32 + 1.0 - ua.x) * tdx
+        } else {
+            (ua.x - i as f32) * tdx
+        };
+        let mut tmy = if d.y > 0.0 {
+            (j as f32 + 1.0 - ua.y) * tdy
+        } else {
+            (ua.y - j as f32) * tdy
+        };
         let mut crossed = 0.0f32;
         for _ in 0..max_cells {
             if ri == 0 && rj == 0 {
@@ -163,7 +201,10 @@ mod tests {
     fn mask(rows: &[&str]) -> CellMask {
         let nz = rows.len();
         let nx = rows[0].len();
-        let h: Vec<f32> = rows.iter().flat_map(|r| r.chars().map(|c| if c == '#' { f32::NAN } else { 0.0 })).collect();
+        let h: Vec<f32> = rows
+            .iter()
+            .flat_map(|r| r.chars().map(|c| if c == '#' { f32::NAN } else { 0.0 }))
+            .collect();
         CellMask::from_heights(nx, nz, &h)
     }
 
@@ -171,12 +212,27 @@ mod tests {
     fn sight_is_blocked_by_walls_and_diagonal_squeezes_but_not_by_open_cells() {
         let m = mask(&["....", ".#..", "....", "...."]);
         assert!(m.line_of_sight(Vec2::new(0.0, 0.0), Vec2::new(3.0, 0.0), true));
-        assert!(!m.line_of_sight(Vec2::new(0.0, 1.0), Vec2::new(3.0, 1.0), true), "wall in the row");
-        assert!(!m.line_of_sight(Vec2::new(0.0, 0.0), Vec2::new(2.0, 2.0), true), "diagonal through the wall");
-        assert!(!m.line_of_sight(Vec2::new(0.0, 3.0), Vec2::new(3.0, 0.0), true), "grazing the wall's corner");
-        assert!(m.line_of_sight(Vec2::new(0.0, 3.0), Vec2::new(3.0, 1.6), true), "below the wall is open");
+        assert!(
+            !m.line_of_sight(Vec2::new(0.0, 1.0), Vec2::new(3.0, 1.0), true),
+            "wall in the row"
+        );
+        assert!(
+            !m.line_of_sight(Vec2::new(0.0, 0.0), Vec2::new(2.0, 2.0), true),
+            "diagonal through the wall"
+        );
+        assert!(
+            !m.line_of_sight(Vec2::new(0.0, 3.0), Vec2::new(3.0, 0.0), true),
+            "grazing the wall's corner"
+        );
+        assert!(
+            m.line_of_sight(Vec2::new(0.0, 3.0), Vec2::new(3.0, 1.6), true),
+            "below the wall is open"
+        );
         let squeeze = mask(&[".#", "#."]);
         assert!(!squeeze.line_of_sight(Vec2::new(0.0, 0.0), Vec2::new(1.0, 1.0), true));
-        assert!(!m.line_of_sight(Vec2::new(0.0, 0.0), Vec2::new(4.0, 0.0), true), "off the grid is blocked");
+        assert!(
+            !m.line_of_sight(Vec2::new(0.0, 0.0), Vec2::new(4.0, 0.0), true),
+            "off the grid is blocked"
+        );
     }
 }

@@ -16,34 +16,80 @@ pub fn box_mesh(min: Vec3, max: Vec3) -> Mesh {
     };
     let positions = (0..8).map(c).collect();
     // Each face as a quad of corner ids, counter-clockwise seen from outside.
-    let faces = [[0, 4, 6, 2], [1, 3, 7, 5], [0, 1, 5, 4], [2, 6, 7, 3], [0, 2, 3, 1], [4, 5, 7, 6]];
+    let faces = [
+        [0, 4, 6, 2],
+        [1, 3, 7, 5],
+        [0, 1, 5, 4],
+        [2, 6, 7, 3],
+        [0, 2, 3, 1],
+        [4, 5, 7, 6],
+    ];
     let mut indices = Vec::new();
     for f in faces {
         indices.push([f[0], f[1], f[2]]);
         indices.push([f[0], f[2], f[3]]);
     }
-    Mesh { name: "box".into(), positions, uvs: Vec::new(), indices, material: 0 }
+    Mesh {
+        name: "box".into(),
+        positions,
+        uvs: Vec::new(),
+        indices,
+        material: 0,
+    }
 }
 
 /// A horizontal quad at height `y` over `x0..x1` x `z0..z1`, facing up or down.
 pub fn quad_y(x0: f32, z0: f32, x1: f32, z1: f32, y: f32, up: bool) -> Mesh {
-    let positions = vec![Vec3::new(x0, y, z0), Vec3::new(x1, y, z0), Vec3::new(x1, y, z1), Vec3::new(x0, y, z1)];
-    let indices = if up { vec![[0, 3, 2], [0, 2, 1]] } else { vec![[0, 1, 2], [0, 2, 3]] };
-    Mesh { name: "quad".into(), positions, uvs: Vec::new(), indices, material: 0 }
+    let positions = vec![
+        Vec3::new(x0, y, z0),
+        Vec3::new(x1, y, z0),
+        Vec3::new(x1, y, z1),
+        Vec3::new(x0, y, z1),
+    ];
+    let indices = if up {
+        vec![[0, 3, 2], [0, 2, 1]]
+    } else {
+        vec![[0, 1, 2], [0, 2, 3]]
+    };
+    Mesh {
+        name: "quad".into(),
+        positions,
+        uvs: Vec::new(),
+        indices,
+        material: 0,
+    }
 }
 
 pub fn scene_of(meshes: Vec<Mesh>) -> Scene {
-    let material = Material { name: "grey".into(), base_color: [0.5; 3], texture: None };
-    Scene { name: "test".into(), meshes, materials: vec![material], textures: Vec::new() }
+    let material = Material {
+        name: "grey".into(),
+        base_color: [0.5; 3],
+        texture: None,
+    };
+    Scene {
+        name: "test".into(),
+        meshes,
+        materials: vec![material],
+        textures: Vec::new(),
+    }
 }
 
 /// A room with floor at y = 0 over `x0..x1` x `z0..z1`, a ceiling at 2.5 m and 0.1 m thick walls
 /// outside that rectangle; `extra` boxes (min, max) are added inside.
 pub fn room(x0: f32, z0: f32, x1: f32, z1: f32, extra: &[(Vec3, Vec3)]) -> Scene {
     let (h, t) = (2.5, 0.1);
-    let mut meshes = vec![quad_y(x0 - t, z0 - t, x1 + t, z1 + t, 0.0, true), quad_y(x0, z0, x1, z1, h, false)];
-    meshes.push(box_mesh(Vec3::new(x0 - t, 0.0, z0 - t), Vec3::new(x0, h, z1 + t)));
-    meshes.push(box_mesh(Vec3::new(x1, 0.0, z0 - t), Vec3::new(x1 + t, h, z1 + t)));
+    let mut meshes = vec![
+        quad_y(x0 - t, z0 - t, x1 + t, z1 + t, 0.0, true),
+        quad_y(x0, z0, x1, z1, h, false),
+    ];
+    meshes.push(box_mesh(
+        Vec3::new(x0 - t, 0.0, z0 - t),
+        Vec3::new(x0, h, z1 + t),
+    ));
+    meshes.push(box_mesh(
+        Vec3::new(x1, 0.0, z0 - t),
+        Vec3::new(x1 + t, h, z1 + t),
+    ));
     meshes.push(box_mesh(Vec3::new(x0, 0.0, z0 - t), Vec3::new(x1, h, z0)));
     meshes.push(box_mesh(Vec3::new(x0, 0.0, z1), Vec3::new(x1, h, z1 + t)));
     meshes.extend(extra.iter().map(|(a, b)| box_mesh(*a, *b)));

@@ -51,6 +51,42 @@ impl Default for RenderOptions {
     }
 }
 
+/// Meshes are cut into pieces of about this size (metres, in x and z) so that frustum culling
+/// works whatever the scene's own grouping (one mesh per material spans a whole apartment).
+const CULL_CELL_M: f32 = 2.0;
+
+/// Splits a mesh by the x/z cell of each triangle's centroid, keeping only the vertices each piece uses.
+fn split_spatially(m: &crate::scene::Mesh, cell_m: f32) -> Vec<crate::scene::Mesh> {
+    use std::collections::BTreeMap;
+    let mut cells: BTreeMap<(i32, i32), Vec<[u32; 3]>> = BTreeMap::new();
+    for t in &m.indices {
+        let c = (m.positions[t[0] as usize] + m.positions[t[1] as usize] + m.positions[t[2] as usize]) / 3.0;
+        cells.entry(((c.x / cell_m).floor() as i32, (c.z / cell_m).floor() as i32)).or_default().push(*t);
+    }
+    cells
+        .into_values()
+        .map(|tris| {
+            let mut remap = vec![u32::MAX; m.positions.len()];
+            let mut part = crate::scene::Mesh { name: m.name.clone(), material: m.material, ..Default::default() };
+            let has_uv = m.uvs.len() == m.positions.len();
+            for t in tris {
+                let t = t.map(|i| {
+                    if remap[i as usize] == u32::MAX {
+                        remap[i as usize] = part.positions.len() as u32;
+                        part.positions.push(m.positions[i as usize]);
+                        if has_uv {
+                            part.uvs.push(m.uvs[i as usize]);
+                        }
+                    }
+                    remap[i as usize]
+                });
+                part.indices.push(t);
+            }
+            part
+        })
+        .collect()
+}
+
 /// A mesh as the rasterizer keeps it: world positions, UVs and per-triangle constants.
 pub(crate) struct RenderMesh {
     pub aabb: Aabb,
@@ -76,37 +112,25 @@ impl Renderer {
         let white = textures.len() as u32;
         textures.push(MipTexture::new(&crate::scene::Texture::solid([255, 255, 255])));
         let light = options.light_dir.normalize();
-        let meshes = scene
-            .meshes
-            .iter()
-            .filter(|m| !m.indices.is_empty())
-            .map(|m| {
-                let mat = &scene.materials[m.material];
-                let tint = m
+        let mut meshes = Vec::new();
+        for m in scene.meshes.iter().filter(|m| !m.indices.is_empty()) {
+            let mat = &scene.materials[m.material];
+            let texture = mat.texture.map(|t| t as u32).unwrap_or(white);
+            for part in split_spatially(m, CULL_CELL_M) {
+                let tint = part
                     .indices
                     .iter()
                     .map(|t| {
-                        let [a, b, c] = t.map(|i| m.positions[i as usize]);
+                        let [a, b, c] = t.map(|i| part.positions[i as usize]);
                         let n = (b - a).cross(c - a).normalize_or_zero();
                         let light = options.ambient + options.diffuse * n.dot(light).abs();
                         mat.base_color.map(|c| ((c * light).clamp(0.0, 1.0) * 256.0).round() as u16)
                     })
                     .collect();
-                let uvs = if m.uvs.len() == m.positions.len() {
-                    m.uvs.iter().map(|u| [u.x, u.y]).collect()
-                } else {
-                    vec![[0.0, 0.0]; m.positions.len()]
-                };
-                RenderMesh {
-                    aabb: m.aabb(),
-                    positions: m.positions.clone(),
-                    uvs,
-                    indices: m.indices.clone(),
-                    tint,
-                    texture: mat.texture.map(|t| t as u32).unwrap_or(white),
-                }
-            })
-            .collect();
+                let uvs = if part.uvs.len() == part.positions.len() { part.uvs.iter().map(|u| [u.x, u.y]).collect() } else { vec![[0.0, 0.0]; part.positions.len()] };
+                meshes.push(RenderMesh { aabb: part.aabb(), positions: part.positions, uvs, indices: part.indices, tint, texture });
+            }
+        }
         Ok(Self { meshes, textures, options })
     }
 
@@ -138,10 +162,10 @@ impl Renderer {
         let (w, h) = (cam.width, cam.height);
         assert_eq!(rgb.len(), poses.len() * w * h * 3, "rgb batch buffer size");
         assert_eq!(depth_m.len(), poses.len() * w * h, "depth batch buffer size");
-        rgb.par_chunks_mut(w * h * 3).zip(depth_m.par_chunks_mut(w * h)).zip(poses.par_iter()).for_each_init(
-            raster::Scratch::default,
-            |scratch, ((rgb, depth), pose)| self.render_into(cam, pose, scratch, rgb, depth),
-        );
+        rgb.par_chunks_mut(w * h * 3)
+            .zip(depth_m.par_chunks_mut(w * h))
+            .zip(poses.par_iter())
+            .for_each(|((rgb, depth), pose)| raster::with_scratch(|scratch| self.render_into(cam, pose, scratch, rgb, depth)));
     }
 }
 

@@ -12,6 +12,8 @@ use glam::{DVec3, Vec3};
 
 /// Triangles are clipped at this camera-space depth (well below the sensor's minimum range).
 pub const NEAR_M: f32 = 0.01;
+/// SIMD width of the inner loops (AVX2: 8 x f32).
+pub const LANES: usize = 8;
 /// Marks a pixel no triangle covers.
 pub const NO_TRIANGLE: u32 = u32::MAX;
 
@@ -31,7 +33,8 @@ pub struct TriSetup {
 pub struct Scratch {
     pub width: usize,
     pub height: usize,
-    /// Inverse z-depth of the nearest surface per pixel; 0 where nothing was drawn.
+    /// Inverse z-depth of the nearest surface per pixel (row-major, then LANES of padding); 0
+    /// where nothing was drawn.
     pub inv_depth: Vec<f32>,
     /// Index into `setups` per pixel, or [`NO_TRIANGLE`].
     pub tri: Vec<u32>,
@@ -39,14 +42,24 @@ pub struct Scratch {
     cam_verts: Vec<Vec3>,
 }
 
+thread_local! {
+    static SCRATCH: std::cell::RefCell<Scratch> = std::cell::RefCell::new(Scratch::default());
+}
+
+/// Runs `f` with this thread's scratch buffers, so parallel rendering allocates and page-faults
+/// its frame buffers once per thread instead of once per task.
+pub fn with_scratch<R>(f: impl FnOnce(&mut Scratch) -> R) -> R {
+    SCRATCH.with(|s| f(&mut s.borrow_mut()))
+}
+
 impl Scratch {
     fn reset(&mut self, w: usize, h: usize) {
         self.width = w;
         self.height = h;
         self.inv_depth.clear();
-        self.inv_depth.resize(w * h, 0.0);
+        self.inv_depth.resize(w * h + LANES, 0.0);
         self.tri.clear();
-        self.tri.resize(w * h, NO_TRIANGLE);
+        self.tri.resize(w * h + LANES, NO_TRIANGLE);
         self.setups.clear();
     }
 }
@@ -131,13 +144,14 @@ fn draw_mesh(mesh: &RenderMesh, verts: &[Vec3], k: &Intrinsics, cull: bool, s: &
         if (j1 as f64) < j0 as f64 {
             continue;
         }
+        let edges = Edges::new(&poly[..np]);
         let id = s.setups.len() as u32;
         s.setups.push(setup(mesh, ti, [a, b, c], n, plane_d, k));
         let inv = s.setups[id as usize].inv_depth;
         let mut drawn = false;
         for j in j0..=j1 as usize {
             let py = j as f32 + 0.5;
-            let Some((xl, xr)) = row_span(&poly[..np], py) else { continue };
+            let Some((xl, xr)) = edges.span(py) else { continue };
             let i0 = ((xl - 0.5).ceil().max(0.0)) as usize;
             let i1 = (xr - 0.5).floor().min(w - 1.0);
             if i1 < i0 as f32 {
@@ -145,23 +159,57 @@ fn draw_mesh(mesh: &RenderMesh, verts: &[Vec3], k: &Intrinsics, cull: bool, s: &
             }
             let row = j * s.width;
             let rowc = inv[1] * (py - k.cy) + inv[2];
-            let zs = &mut s.inv_depth[row + i0..=row + i1 as usize];
-            let ids = &mut s.tri[row + i0..=row + i1 as usize];
+            let n = i1 as usize + 1 - i0;
             let x0 = i0 as f32 + 0.5 - k.cx;
-            // Branch-free depth test, so that it compiles to SIMD compares and blends.
-            let mut any = false;
-            for (m, (z, t)) in zs.iter_mut().zip(ids.iter_mut()).enumerate() {
-                let q = inv[0] * (x0 + m as f32) + rowc;
-                let closer = q > *z;
-                *z = if closer { q } else { *z };
-                *t = if closer { id } else { *t };
-                any |= closer;
-            }
-            drawn |= any;
+            drawn |= depth_test_span(&mut s.inv_depth[row + i0..], &mut s.tri[row + i0..], n, x0, inv[0], rowc, id);
         }
         if !drawn {
             s.setups.pop();
         }
+    }
+}
+
+/// Depth test of `n` pixels of a span: where `a x + c` (x = x0, x0 + 1, ...) is nearer than the
+/// buffer, store it and `id`. Returns whether any pixel passed. The buffers must extend [`LANES`]
+/// entries past the span (the scratch buffers carry that padding); lanes past `n` are masked off.
+#[inline(always)]
+fn depth_test_span(z: &mut [f32], t: &mut [u32], n: usize, x0: f32, a: f32, c: f32, id: u32) -> bool {
+    assert!(z.len() >= n.div_ceil(LANES) * LANES && t.len() >= n.div_ceil(LANES) * LANES);
+    #[cfg(target_feature = "avx2")]
+    // SAFETY: AVX2 is enabled at compile time; every 8-lane load and store stays inside `z` and
+    // `t` by the assertion above.
+    unsafe {
+        use std::arch::x86_64::*;
+        let lane = _mm256_setr_ps(0.0, 1.0, 2.0, 3.0, 4.0, 5.0, 6.0, 7.0);
+        let lane_i = _mm256_setr_epi32(0, 1, 2, 3, 4, 5, 6, 7);
+        let (va, vc, vid) = (_mm256_set1_ps(a), _mm256_set1_ps(c), _mm256_set1_epi32(id as i32));
+        let mut any = _mm256_setzero_si256();
+        for k in (0..n).step_by(LANES) {
+            let x = _mm256_add_ps(_mm256_set1_ps(x0 + k as f32), lane);
+            let q = _mm256_fmadd_ps(va, x, vc);
+            let zp = z.as_mut_ptr().add(k);
+            let tp = t.as_mut_ptr().add(k) as *mut __m256i;
+            let old = _mm256_loadu_ps(zp);
+            let inside = _mm256_cmpgt_epi32(_mm256_set1_epi32((n - k) as i32), lane_i);
+            let closer = _mm256_and_si256(_mm256_castps_si256(_mm256_cmp_ps::<_CMP_GT_OQ>(q, old)), inside);
+            _mm256_storeu_ps(zp, _mm256_blendv_ps(old, q, _mm256_castsi256_ps(closer)));
+            _mm256_storeu_si256(tp, _mm256_blendv_epi8(_mm256_loadu_si256(tp), vid, closer));
+            any = _mm256_or_si256(any, closer);
+        }
+        _mm256_testz_si256(any, any) == 0
+    }
+    #[cfg(not(target_feature = "avx2"))]
+    {
+        let mut any = false;
+        for m in 0..n {
+            let q = a * (x0 + m as f32) + c;
+            if q > z[m] {
+                z[m] = q;
+                t[m] = id;
+                any = true;
+            }
+        }
+        any
     }
 }
 
@@ -171,25 +219,44 @@ fn project(v: Vec3, k: &Intrinsics) -> [f32; 2] {
     [k.cx + k.fx * v.x / d, k.cy - k.fy * v.y / d]
 }
 
-/// The x-extent of a convex polygon along the horizontal line y = py. Each edge's endpoints are
-/// put in a canonical order first, so two triangles sharing an edge compute bit-identical
+/// The edges of a convex screen polygon, for the x-extent of each row it covers. Each edge's
+/// endpoints are put in a canonical order, so two triangles sharing an edge compute bit-identical
 /// crossings and no pixel between them is lost.
-#[inline]
-fn row_span(poly: &[[f32; 2]], py: f32) -> Option<(f32, f32)> {
-    let (mut xl, mut xr) = (f32::MAX, f32::MIN);
-    for e in 0..poly.len() {
-        let (mut p, mut q) = (poly[e], poly[(e + 1) % poly.len()]);
-        if (p[1], p[0]) > (q[1], q[0]) {
-            std::mem::swap(&mut p, &mut q);
+struct Edges {
+    /// (y_top, y_bottom, x at y_top, dx/dy)
+    e: [[f32; 4]; 4],
+    n: usize,
+}
+
+impl Edges {
+    fn new(poly: &[[f32; 2]]) -> Self {
+        let mut e = [[0f32; 4]; 4];
+        let mut n = 0;
+        for k in 0..poly.len() {
+            let (mut p, mut q) = (poly[k], poly[(k + 1) % poly.len()]);
+            if (p[1], p[0]) > (q[1], q[0]) {
+                std::mem::swap(&mut p, &mut q);
+            }
+            if p[1] < q[1] {
+                e[n] = [p[1], q[1], p[0], (q[0] - p[0]) / (q[1] - p[1])];
+                n += 1;
+            }
         }
-        if py < p[1] || py > q[1] || p[1] == q[1] {
-            continue;
-        }
-        let x = p[0] + (py - p[1]) * (q[0] - p[0]) / (q[1] - p[1]);
-        xl = xl.min(x);
-        xr = xr.max(x);
+        Self { e, n }
     }
-    (xl <= xr).then_some((xl, xr))
+
+    #[inline]
+    fn span(&self, py: f32) -> Option<(f32, f32)> {
+        let (mut xl, mut xr) = (f32::MAX, f32::MIN);
+        for &[y0, y1, x0, slope] in &self.e[..self.n] {
+            if py >= y0 && py <= y1 {
+                let x = x0 + (py - y0) * slope;
+                xl = xl.min(x);
+                xr = xr.max(x);
+            }
+        }
+        (xl <= xr).then_some((xl, xr))
+    }
 }
 
 /// Attribute planes of one triangle (see the module comment).

@@ -14,12 +14,23 @@ impl GeodesicField {
     /// Free 8-neighbours of cell `c` (and how many); diagonal steps need both side cells free.
     fn neighbours(&self, c: usize) -> ([usize; 8], usize) {
         let (i, j) = ((c % self.mask.nx) as i64, (c / self.mask.nx) as i64);
-        const STEPS: [(i64, i64); 8] = [(1, 0), (-1, 0), (0, 1), (0, -1), (1, 1), (1, -1), (-1, 1), (-1, -1)];
+        const STEPS: [(i64, i64); 8] = [
+            (1, 0),
+            (-1, 0),
+            (0, 1),
+            (0, -1),
+            (1, 1),
+            (1, -1),
+            (-1, 1),
+            (-1, -1),
+        ];
         let m = &self.mask;
         let mut out = [0; 8];
         let mut k = 0;
         for (di, dj) in STEPS {
-            if m.free(i + di, j + dj) && (di == 0 || dj == 0 || (m.free(i + di, j) && m.free(i, j + dj))) {
+            if m.free(i + di, j + dj)
+                && (di == 0 || dj == 0 || (m.free(i + di, j) && m.free(i, j + dj)))
+            {
                 out[k] = self.cell_index(i + di, j + dj);
                 k += 1;
             }
@@ -45,7 +56,10 @@ impl GeodesicField {
                 continue;
             }
             let pu = self.cell_pos(u);
-            if !self.mask.line_of_sight(self.vertex_pos(self.parent[u]), pu, true) {
+            if !self
+                .mask
+                .line_of_sight(self.vertex_pos(self.parent[u]), pu, true)
+            {
                 self.repair(u, &settled);
                 if self.parent[u] == NONE {
                     continue;
@@ -102,7 +116,9 @@ impl GeodesicField {
         let (i, j) = (pu.x as i64, pu.y as i64);
         for cj in j - 2..=j + 1 {
             for ci in i - 2..=i + 1 {
-                let Some(k) = self.settle_corner(ci, cj, settled) else { continue };
+                let Some(k) = self.settle_corner(ci, cj, settled) else {
+                    continue;
+                };
                 let kp = self.vertex_pos(k);
                 let via = self.dist_m[k as usize] + kp.distance(pu) * self.cell_m;
                 if via < best_d && self.mask.line_of_sight(kp, pu, true) {

@@ -25,10 +25,16 @@ fn geodesic_across_open_floor_equals_euclidean_in_every_direction() {
         let d = f.distance(p);
         assert!((d / 4.1 - 1.0).abs() < 0.01, "{deg} deg: {d}");
         let dir = f.descent_direction(p).unwrap();
-        assert!(dir.dot(-Vec2::new(a.cos(), a.sin())) > 0.999, "{deg} deg: direction {dir}");
+        assert!(
+            dir.dot(-Vec2::new(a.cos(), a.sin())) > 0.999,
+            "{deg} deg: direction {dir}"
+        );
     }
     assert!(f.distance(goal) < 1e-4);
-    assert!((f.distance(goal + Vec3::new(0.013, 0.0, -0.021)) - 0.0247).abs() < 1e-3, "exact near the goal");
+    assert!(
+        (f.distance(goal + Vec3::new(0.013, 0.0, -0.021)) - 0.0247).abs() < 1e-3,
+        "exact near the goal"
+    );
     assert_eq!(f.descent_direction(goal), None);
 }
 
@@ -49,13 +55,23 @@ fn geodesic_around_a_wall_matches_the_taut_string_around_its_inflated_end() {
     let expected = 2.0 * (tangent + r * arc_rad) + 0.1;
     let f = GeodesicField::compute(&g, goal);
     let d = f.distance(start);
-    assert!((d / expected - 1.0).abs() < 0.02, "geodesic {d}, taut string {expected}");
+    assert!(
+        (d / expected - 1.0).abs() < 0.02,
+        "geodesic {d}, taut string {expected}"
+    );
     let path = f.path(start);
     assert_eq!(path[0], start);
     assert!((*path.last().unwrap() - goal).length() < 1e-4);
-    assert!((polyline_m(&path) / d - 1.0).abs() < 0.005, "path {} vs {d}", polyline_m(&path));
+    assert!(
+        (polyline_m(&path) / d - 1.0).abs() < 0.005,
+        "path {} vs {d}",
+        polyline_m(&path)
+    );
     assert!(path.iter().all(|p| g.is_navigable(*p)));
-    assert!(path.iter().any(|p| p.x > 0.1), "the path goes round the wall's end");
+    assert!(
+        path.iter().any(|p| p.x > 0.1),
+        "the path goes round the wall's end"
+    );
     let dir = f.descent_direction(start).unwrap();
     let to_corner = (Vec2::new(0.18, -0.05) - Vec2::new(start.x, start.z)).normalize();
     assert!(dir.dot(to_corner) > 0.99, "heads for the wall's end: {dir}");
@@ -87,7 +103,10 @@ fn visibility_dijkstra(m: &CellMask, verts: &[Vec2]) -> Vec<f32> {
     let mut dist = vec![f32::INFINITY; nv];
     let mut done = vec![false; nv];
     dist[0] = 0.0;
-    while let Some(u) = (0..nv).filter(|&i| !done[i] && dist[i].is_finite()).min_by(|&a, &b| dist[a].total_cmp(&dist[b])) {
+    while let Some(u) = (0..nv)
+        .filter(|&i| !done[i] && dist[i].is_finite())
+        .min_by(|&a, &b| dist[a].total_cmp(&dist[b]))
+    {
         done[u] = true;
         for v in 0..nv {
             let c = dist[u] + verts[u].distance(verts[v]);
@@ -127,14 +146,21 @@ fn geodesic_matches_a_corner_visibility_graph_on_random_clutter() {
         for _ in 0..200 {
             let p = g.sample_navigable(&mut rng).unwrap();
             let d = f.distance(p);
-            assert_eq!(d.is_finite(), g.island_of(p) == g.island_of(goal), "reachability at {p}");
+            assert_eq!(
+                d.is_finite(),
+                g.island_of(p) == g.island_of(goal),
+                "reachability at {p}"
+            );
             let q = f.to_grid(p);
             let reference = (0..verts.len())
                 .filter(|&i| vd[i].is_finite() && f.mask.line_of_sight(verts[i], q, true))
                 .map(|i| (vd[i] + verts[i].distance(q)) * g.cell_m)
                 .fold(f32::INFINITY, f32::min);
             if reference.is_finite() && reference > 0.5 {
-                assert!(d <= reference * 1.01, "seed {seed} at {p}: field {d}, reference {reference}");
+                assert!(
+                    d <= reference * 1.01,
+                    "seed {seed} at {p}: field {d}, reference {reference}"
+                );
             }
             if d.is_finite() && d < reference * 0.99 {
                 // Shorter than the corner graph only through diagonal gaps it cannot thread: the
@@ -146,7 +172,10 @@ fn geodesic_matches_a_corner_visibility_graph_on_random_clutter() {
                     let k = (a.distance(b) * 20.0) as usize + 1;
                     for s in 1..k {
                         let x = a + (b - a) * (s as f32 / k as f32);
-                        assert!(f.mask.free(x.x.round() as i64, x.y.round() as i64), "path leaves the free cells at {x}");
+                        assert!(
+                            f.mask.free(x.x.round() as i64, x.y.round() as i64),
+                            "path leaves the free cells at {x}"
+                        );
                     }
                 }
             }
