@@ -13,7 +13,12 @@ pub struct Progress {
 impl Progress {
     pub fn new(what: &'static str, total: usize) -> Self {
         let now = Instant::now();
-        Self { what, total, start: now, last: now - Duration::from_secs(1) }
+        Self {
+            what,
+            total,
+            start: now,
+            last: now - Duration::from_secs(1),
+        }
     }
 
     pub fn update(&mut self, done: usize) {
@@ -23,9 +28,16 @@ impl Progress {
         self.last = Instant::now();
         let secs = self.start.elapsed().as_secs_f64().max(1e-9);
         let rate = done as f64 / secs;
-        let eta = if rate > 0.0 { (self.total.saturating_sub(done)) as f64 / rate } else { f64::NAN };
+        let eta = if rate > 0.0 {
+            (self.total.saturating_sub(done)) as f64 / rate
+        } else {
+            f64::NAN
+        };
         let width = 30;
-        let filled = (width * done).checked_div(self.total).unwrap_or(width).min(width);
+        let filled = (width * done)
+            .checked_div(self.total)
+            .unwrap_or(width)
+            .min(width);
         eprint!(
             "\r[{}{}] {done}/{} {} | {rate:.1}/s | elapsed {} | eta {}   ",
             "#".repeat(filled),
@@ -33,7 +45,11 @@ impl Progress {
             self.total,
             self.what,
             hms(secs),
-            if eta.is_finite() { hms(eta) } else { "?".into() }
+            if eta.is_finite() {
+                hms(eta)
+            } else {
+                "?".into()
+            }
         );
         std::io::stderr().flush().ok();
     }

@@ -16,8 +16,12 @@ pub fn load(spec: &str, z_up: bool) -> Result<Scene> {
     }
     let path = Path::new(spec);
     if !path.exists() {
-        anyhow::bail!("scene '{spec}': neither a split/index such as val/3 nor an existing mesh file");
+        anyhow::bail!(
+            "scene '{spec}': neither a split/index such as val/3 nor an existing mesh file"
+        );
     }
-    let opts = LoadOptions { up: if z_up { UpAxis::Z } else { UpAxis::Y } };
+    let opts = LoadOptions {
+        up: if z_up { UpAxis::Z } else { UpAxis::Y },
+    };
     Ok(load_scene(path, &opts)?)
 }

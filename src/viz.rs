@@ -8,16 +8,24 @@ use sim::nav::{GeodesicField, NavGrid};
 use std::path::Path;
 
 /// A perceptually ordered colour map (a polynomial fit of "turbo"), t in [0, 1].
+#[allow(clippy::excessive_precision)] // the fit's published coefficients
 pub fn turbo(t: f32) -> [u8; 3] {
     let t = t.clamp(0.0, 1.0);
-    let r = 0.13572138 + t * (4.6153926 + t * (-42.66032258 + t * (132.13108234 + t * (-152.94239396 + t * 59.28637943))));
-    let g = 0.09140261 + t * (2.19418839 + t * (4.84296658 + t * (-14.18503333 + t * (4.27729857 + t * 2.82956604))));
-    let b = 0.1066733 + t * (12.64194608 + t * (-60.58204836 + t * (110.36276771 + t * (-89.90310912 + t * 27.34824973))));
+    let r = 0.13572138
+        + t * (4.6153926
+            + t * (-42.66032258 + t * (132.13108234 + t * (-152.94239396 + t * 59.28637943))));
+    let g = 0.09140261
+        + t * (2.19418839
+            + t * (4.84296658 + t * (-14.18503333 + t * (4.27729857 + t * 2.82956604))));
+    let b = 0.1066733
+        + t * (12.64194608
+            + t * (-60.58204836 + t * (110.36276771 + t * (-89.90310912 + t * 27.34824973))));
     [r, g, b].map(|c| (c.clamp(0.0, 1.0) * 255.0).round() as u8)
 }
 
 fn save(img: &RgbImage, path: &Path) -> Result<()> {
-    img.save(path).with_context(|| format!("writing {}", path.display()))
+    img.save(path)
+        .with_context(|| format!("writing {}", path.display()))
 }
 
 pub fn save_rgb(rgb: &[u8], w: usize, h: usize, path: &Path) -> Result<()> {
@@ -26,7 +34,13 @@ pub fn save_rgb(rgb: &[u8], w: usize, h: usize, path: &Path) -> Result<()> {
 }
 
 /// Depth colour-mapped over [0, max_m]; pixels without a reading are black.
-pub fn save_depth_color(depth_m: &[f32], w: usize, h: usize, max_m: f32, path: &Path) -> Result<()> {
+pub fn save_depth_color(
+    depth_m: &[f32],
+    w: usize,
+    h: usize,
+    max_m: f32,
+    path: &Path,
+) -> Result<()> {
     let img = RgbImage::from_fn(w as u32, h as u32, |x, y| {
         let d = depth_m[y as usize * w + x as usize];
         Rgb(if d > 0.0 { turbo(d / max_m) } else { [0, 0, 0] })
@@ -36,9 +50,17 @@ pub fn save_depth_color(depth_m: &[f32], w: usize, h: usize, max_m: f32, path: &
 
 /// Depth as a 16-bit PNG in millimetres (the TUM / Redwood convention; 0 = no reading).
 pub fn save_depth_mm16(depth_m: &[f32], w: usize, h: usize, path: &Path) -> Result<()> {
-    let img: ImageBuffer<Luma<u16>, Vec<u16>> =
-        ImageBuffer::from_raw(w as u32, h as u32, depth_m.iter().map(|d| (d * 1000.0).round().clamp(0.0, 65535.0) as u16).collect()).context("depth buffer size")?;
-    img.save(path).with_context(|| format!("writing {}", path.display()))
+    let img: ImageBuffer<Luma<u16>, Vec<u16>> = ImageBuffer::from_raw(
+        w as u32,
+        h as u32,
+        depth_m
+            .iter()
+            .map(|d| (d * 1000.0).round().clamp(0.0, 65535.0) as u16)
+            .collect(),
+    )
+    .context("depth buffer size")?;
+    img.save(path)
+        .with_context(|| format!("writing {}", path.display()))
 }
 
 /// A top-down map: one block of `px` pixels per grid cell, north (-Z) up.
@@ -52,8 +74,17 @@ impl TopDown {
     /// Navigable cells coloured by geodesic distance to the goal when a field is given.
     pub fn new(grid: &NavGrid, field: Option<&GeodesicField>, max_px: u32) -> Self {
         let px = (max_px / grid.nx.max(grid.nz) as u32).max(1);
-        let mut img = RgbImage::from_pixel(grid.nx as u32 * px, grid.nz as u32 * px, Rgb([40, 40, 46]));
-        let far = field.map(|f| f.cell_distances_m().iter().copied().filter(|d| d.is_finite()).fold(1.0f32, f32::max)).unwrap_or(1.0);
+        let mut img =
+            RgbImage::from_pixel(grid.nx as u32 * px, grid.nz as u32 * px, Rgb([40, 40, 46]));
+        let far = field
+            .map(|f| {
+                f.cell_distances_m()
+                    .iter()
+                    .copied()
+                    .filter(|d| d.is_finite())
+                    .fold(1.0f32, f32::max)
+            })
+            .unwrap_or(1.0);
         for iz in 0..grid.nz {
             for ix in 0..grid.nx {
                 if !grid.is_cell_navigable(ix, iz) {
@@ -73,12 +104,19 @@ impl TopDown {
                 }
             }
         }
-        Self { img, grid: grid.clone(), px }
+        Self {
+            img,
+            grid: grid.clone(),
+            px,
+        }
     }
 
     fn to_px(&self, p: Vec3) -> (f32, f32) {
         let s = self.px as f32 / self.grid.cell_m;
-        ((p.x - self.grid.origin_x) * s + 0.5 * self.px as f32, (p.z - self.grid.origin_z) * s + 0.5 * self.px as f32)
+        (
+            (p.x - self.grid.origin_x) * s + 0.5 * self.px as f32,
+            (p.z - self.grid.origin_z) * s + 0.5 * self.px as f32,
+        )
     }
 
     pub fn disc(&mut self, p: Vec3, radius_m: f32, c: [u8; 3]) {
@@ -87,7 +125,12 @@ impl TopDown {
         for y in (cy - r).floor() as i64..=(cy + r).ceil() as i64 {
             for x in (cx - r).floor() as i64..=(cx + r).ceil() as i64 {
                 let inside = (x as f32 - cx).powi(2) + (y as f32 - cy).powi(2) <= r * r;
-                if inside && x >= 0 && y >= 0 && (x as u32) < self.img.width() && (y as u32) < self.img.height() {
+                if inside
+                    && x >= 0
+                    && y >= 0
+                    && (x as u32) < self.img.width()
+                    && (y as u32) < self.img.height()
+                {
                     self.img.put_pixel(x as u32, y as u32, Rgb(c));
                 }
             }
@@ -103,7 +146,11 @@ impl TopDown {
                 let (x, y) = (a.0 + (b.0 - a.0) * t, a.1 + (b.1 - a.1) * t);
                 for (dx, dy) in [(0, 0), (1, 0), (0, 1), (1, 1)] {
                     let (x, y) = (x as i64 + dx, y as i64 + dy);
-                    if x >= 0 && y >= 0 && (x as u32) < self.img.width() && (y as u32) < self.img.height() {
+                    if x >= 0
+                        && y >= 0
+                        && (x as u32) < self.img.width()
+                        && (y as u32) < self.img.height()
+                    {
                         self.img.put_pixel(x as u32, y as u32, Rgb(c));
                     }
                 }

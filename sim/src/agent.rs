@@ -14,7 +14,12 @@ pub enum Action {
 }
 
 impl Action {
-    pub const ALL: [Action; 4] = [Action::Stop, Action::MoveForward, Action::TurnLeft, Action::TurnRight];
+    pub const ALL: [Action; 4] = [
+        Action::Stop,
+        Action::MoveForward,
+        Action::TurnLeft,
+        Action::TurnRight,
+    ];
 
     pub fn id(self) -> u8 {
         self as u8
@@ -89,7 +94,10 @@ mod tests {
         assert!((a.forward() - Vec3::NEG_Z).length() < 1e-6);
         assert!((a.right() - Vec3::X).length() < 1e-6);
         let l = AgentState::new(Vec3::ZERO, std::f32::consts::FRAC_PI_2);
-        assert!((l.forward() - Vec3::NEG_X).length() < 1e-6, "turning left from -Z faces -X");
+        assert!(
+            (l.forward() - Vec3::NEG_X).length() < 1e-6,
+            "turning left from -Z faces -X"
+        );
         assert!((l.rotation() * Vec3::NEG_Z - l.forward()).length() < 1e-6);
         for yaw in [-3.0f32, -1.0, 0.3, 2.5] {
             let s = AgentState::new(Vec3::ZERO, yaw);

@@ -22,7 +22,11 @@ pub struct AgentBody {
 
 impl Default for AgentBody {
     fn default() -> Self {
-        Self { radius_m: 0.18, height_m: 0.88, clearance_m: 0.1 }
+        Self {
+            radius_m: 0.18,
+            height_m: 0.88,
+            clearance_m: 0.1,
+        }
     }
 }
 
@@ -59,11 +63,19 @@ impl CollisionWorld {
         for m in &scene.meshes {
             let base = vertices.len() as u32;
             vertices.extend(m.positions.iter().map(|p| pt(*p)));
-            indices.extend(m.indices.iter().map(|t| [t[0] + base, t[1] + base, t[2] + base]));
+            indices.extend(
+                m.indices
+                    .iter()
+                    .map(|t| [t[0] + base, t[1] + base, t[2] + base]),
+            );
         }
         let mesh = TriMesh::new(vertices, indices);
         let half = 0.5 * (body.height_m - body.clearance_m);
-        Ok(Self { mesh, body, cylinder: Cylinder::new(half, body.radius_m) })
+        Ok(Self {
+            mesh,
+            body,
+            cylinder: Cylinder::new(half, body.radius_m),
+        })
     }
 
     pub fn body(&self) -> AgentBody {
@@ -77,25 +89,79 @@ impl CollisionWorld {
 
     /// True when the agent's cylinder standing with its feet at `feet` touches no triangle.
     pub fn is_free(&self, feet: Vec3) -> bool {
-        !query::intersection_test(&self.cylinder_pose(feet), &self.cylinder, &Isometry::identity(), &self.mesh)
-            .unwrap_or(true)
+        !query::intersection_test(
+            &self.cylinder_pose(feet),
+            &self.cylinder,
+            &Isometry::identity(),
+            &self.mesh,
+        )
+        .unwrap_or(true)
     }
 
     /// Distance along a ray to the first triangle (either side), if any within `max_m`.
     pub fn raycast(&self, origin: Vec3, dir: Vec3, max_m: f32) -> Option<f32> {
-        self.mesh.cast_ray(&Isometry::identity(), &Ray::new(pt(origin), vecn(dir)), max_m, true)
+        self.mesh.cast_ray(
+            &Isometry::identity(),
+            &Ray::new(pt(origin), vecn(dir)),
+            max_m,
+            true,
+        )
     }
 
     /// Like [`raycast`](Self::raycast), also returning the unit normal of the surface hit.
     pub fn raycast_normal(&self, origin: Vec3, dir: Vec3, max_m: f32) -> Option<(f32, Vec3)> {
         self.mesh
-            .cast_ray_and_get_normal(&Isometry::identity(), &Ray::new(pt(origin), vecn(dir)), max_m, true)
-            .map(|h| (h.time_of_impact, Vec3::new(h.normal.x, h.normal.y, h.normal.z)))
+            .cast_ray_and_get_normal(
+                &Isometry::identity(),
+                &Ray::new(pt(origin), vecn(dir)),
+                max_m,
+                true,
+            )
+            .map(|h| {
+                (
+                    h.time_of_impact,
+                    Vec3::new(h.normal.x, h.normal.y, h.normal.z),
+                )
+            })
+    }
+
+    /// Like [`raycast_normal`](Self::raycast_normal), but the normal is the hit triangle's own
+    /// (from its counter-clockwise winding: the side it faces), not the side the ray came from.
+    /// A floor seen from inside a closed box faces away from the ray.
+    pub fn raycast_winding_normal(
+        &self,
+        origin: Vec3,
+        dir: Vec3,
+        max_m: f32,
+    ) -> Option<(f32, Vec3)> {
+        let hit = self.mesh.cast_ray_and_get_normal(
+            &Isometry::identity(),
+            &Ray::new(pt(origin), vecn(dir)),
+            max_m,
+            true,
+        )?;
+        let n_tri = self.mesh.indices().len() as u32;
+        let tri = match hit.feature {
+            parry3d::shape::FeatureId::Face(i) => i % n_tri,
+            _ => {
+                return Some((
+                    hit.time_of_impact,
+                    Vec3::new(hit.normal.x, hit.normal.y, hit.normal.z),
+                ))
+            }
+        };
+        let [a, b, c] = self.mesh.indices()[tri as usize].map(|i| self.mesh.vertices()[i as usize]);
+        let n = (b - a).cross(&(c - a));
+        Some((
+            hit.time_of_impact,
+            Vec3::new(n.x, n.y, n.z).normalize_or_zero(),
+        ))
     }
 
     /// Height of the first surface below `above` (searching at most `max_drop_m` down).
     pub fn floor_below(&self, above: Vec3, max_drop_m: f32) -> Option<f32> {
-        self.raycast(above, -Vec3::Y, max_drop_m).map(|t| above.y - t)
+        self.raycast(above, -Vec3::Y, max_drop_m)
+            .map(|t| above.y - t)
     }
 
     /// Sweeps the cylinder from `from` towards `to` (feet positions, same height) and stops at the
@@ -105,12 +171,28 @@ impl CollisionWorld {
         let delta = to - from;
         let len = delta.length();
         if len < 1e-9 {
-            return MoveResult { position: from, collided: false };
+            return MoveResult {
+                position: from,
+                collided: false,
+            };
         }
-        let opts = ShapeCastOptions { max_time_of_impact: 1.0, target_distance: 0.0, stop_at_penetration: false, compute_impact_geometry_on_penetration: false };
-        let hit = query::cast_shapes(&self.cylinder_pose(from), &vecn(delta), &self.cylinder, &Isometry::identity(), &Vector::zeros(), &self.mesh, opts)
-            .ok()
-            .flatten();
+        let opts = ShapeCastOptions {
+            max_time_of_impact: 1.0,
+            target_distance: 0.0,
+            stop_at_penetration: false,
+            compute_impact_geometry_on_penetration: false,
+        };
+        let hit = query::cast_shapes(
+            &self.cylinder_pose(from),
+            &vecn(delta),
+            &self.cylinder,
+            &Isometry::identity(),
+            &Vector::zeros(),
+            &self.mesh,
+            opts,
+        )
+        .ok()
+        .flatten();
         let (mut end, collided) = match hit {
             Some(h) if h.time_of_impact < 1.0 => {
                 let t = ((h.time_of_impact * len - SKIN_M) / len).max(0.0);
@@ -122,6 +204,9 @@ impl CollisionWorld {
         if let Some(y) = self.floor_below(probe, 2.0 * self.body.clearance_m) {
             end.y = y;
         }
-        MoveResult { position: end, collided }
+        MoveResult {
+            position: end,
+            collided,
+        }
     }
 }

@@ -28,11 +28,26 @@ pub struct SceneAssets {
 }
 
 impl SceneAssets {
-    pub fn new(scene: Scene, body: AgentBody, render: RenderOptions) -> Result<Self, crate::SimError> {
+    pub fn new(
+        scene: Scene,
+        body: AgentBody,
+        render: RenderOptions,
+    ) -> Result<Self, crate::SimError> {
         let renderer = Renderer::new(&scene, render)?;
         let world = CollisionWorld::new(&scene, body)?;
-        let grid = NavGrid::build(&world, scene.aabb(), &NavGridParams::default())?;
-        Ok(Self { scene, renderer, world, grid })
+        let grid =
+            NavGrid::build(&world, scene.aabb(), &NavGridParams::default()).map_err(|e| {
+                crate::SimError::InvalidScene {
+                    scene: scene.name.clone(),
+                    msg: e.to_string(),
+                }
+            })?;
+        Ok(Self {
+            scene,
+            renderer,
+            world,
+            grid,
+        })
     }
 }
 
@@ -94,12 +109,26 @@ pub struct NavEnv {
 
 impl NavEnv {
     /// Starts `episode`; `seed` drives the actuation noise of this episode.
-    pub fn new(assets: Arc<SceneAssets>, config: EnvConfig, episode: &Episode, seed: u64) -> Result<Self, crate::SimError> {
+    pub fn new(
+        assets: Arc<SceneAssets>,
+        config: EnvConfig,
+        episode: &Episode,
+        seed: u64,
+    ) -> Result<Self, crate::SimError> {
         let start = Vec3::from_array(episode.start_position);
         let goal = Vec3::from_array(
-            episode.goals.first().ok_or_else(|| crate::SimError::Invalid(format!("episode {} has no goal", episode.episode_id)))?.position,
+            episode
+                .goals
+                .first()
+                .ok_or_else(|| {
+                    crate::SimError::Invalid(format!("episode {} has no goal", episode.episode_id))
+                })?
+                .position,
         );
-        let state = AgentState::new(start, AgentState::yaw_from_quat_xyzw(episode.start_rotation));
+        let state = AgentState::new(
+            start,
+            AgentState::yaw_from_quat_xyzw(episode.start_rotation),
+        );
         let field = GeodesicField::compute(&assets.grid, goal);
         let d0 = field.distance(start);
         if !d0.is_finite() {
@@ -108,8 +137,23 @@ impl NavEnv {
                 episode.episode_id, episode.scene_id
             )));
         }
-        let proprio = Proprio { collided: false, prev_action: None, pointgoal: polar_pointgoal(&state, goal) };
-        Ok(Self { measures: EpisodeMeasures::new(d0, start), assets, config, state, goal, field, proprio, steps: 0, done: false, rng: Rng::new(seed) })
+        let proprio = Proprio {
+            collided: false,
+            prev_action: None,
+            pointgoal: polar_pointgoal(&state, goal),
+        };
+        Ok(Self {
+            measures: EpisodeMeasures::new(d0, start),
+            assets,
+            config,
+            state,
+            goal,
+            field,
+            proprio,
+            steps: 0,
+            done: false,
+            rng: Rng::new(seed),
+        })
     }
 
     pub fn proprio(&self) -> Proprio {
@@ -149,18 +193,40 @@ impl NavEnv {
     pub fn step(&mut self, action: Action) -> StepOutcome {
         assert!(!self.done, "step() on a finished episode");
         self.steps += 1;
-        let collided = if action == Action::Stop { false } else { move_agent(&self.assets.world, &self.config, &mut self.state, action, &mut self.rng) };
+        let collided = if action == Action::Stop {
+            false
+        } else {
+            move_agent(
+                &self.assets.world,
+                &self.config,
+                &mut self.state,
+                action,
+                &mut self.rng,
+            )
+        };
         let dist = self.distance_to_goal();
-        let reward = self.measures.step(self.state.position, dist, action == Action::Stop);
+        let reward = self
+            .measures
+            .step(self.state.position, dist, action == Action::Stop);
         self.proprio.collided = collided;
         self.proprio.prev_action = Some(action);
         self.done = action == Action::Stop || self.steps >= self.config.max_steps;
-        StepOutcome { reward, done: self.done, metrics: self.done.then(|| self.measures.metrics()) }
+        StepOutcome {
+            reward,
+            done: self.done,
+            metrics: self.done.then(|| self.measures.metrics()),
+        }
     }
 }
 
 /// Moves `state` by one noisy `action` (not Stop) and returns the collision flag.
-pub fn move_agent(world: &CollisionWorld, config: &EnvConfig, state: &mut AgentState, action: Action, rng: &mut Rng) -> bool {
+pub fn move_agent(
+    world: &CollisionWorld,
+    config: &EnvConfig,
+    state: &mut AgentState,
+    action: Action,
+    rng: &mut Rng,
+) -> bool {
     let motion = config.actuation.sample_motion(action, rng);
     let (target, yaw) = crate::noise::actuation::apply(state, &motion);
     let m = world.sweep(state.position, target);
@@ -182,9 +248,17 @@ pub struct BatchEnv {
 impl BatchEnv {
     /// All envs must share one camera spec.
     pub fn new(envs: Vec<NavEnv>) -> Self {
-        let camera = envs.first().map(|e| e.config.camera.clone()).unwrap_or_else(|| CameraSpec::new(1, 1));
+        let camera = envs
+            .first()
+            .map(|e| e.config.camera.clone())
+            .unwrap_or_else(|| CameraSpec::new(1, 1));
         let n = envs.len() * camera.width * camera.height;
-        let mut b = Self { envs, camera, rgb: vec![0; n * 3], depth_m: vec![0.0; n] };
+        let mut b = Self {
+            envs,
+            camera,
+            rgb: vec![0; n * 3],
+            depth_m: vec![0.0; n],
+        };
         b.render();
         b
     }
@@ -193,7 +267,12 @@ impl BatchEnv {
     /// then renders the new observations.
     pub fn step(&mut self, actions: &[Action]) -> Vec<Option<StepOutcome>> {
         assert_eq!(actions.len(), self.envs.len(), "one action per env");
-        let out = self.envs.par_iter_mut().zip(actions.par_iter()).map(|(e, &a)| (!e.done).then(|| e.step(a))).collect();
+        let out = self
+            .envs
+            .par_iter_mut()
+            .zip(actions.par_iter())
+            .map(|(e, &a)| (!e.done).then(|| e.step(a)))
+            .collect();
         self.render();
         out
     }
@@ -207,9 +286,14 @@ impl BatchEnv {
     fn render(&mut self) {
         let px = self.camera.width * self.camera.height;
         let cam = &self.camera;
-        self.rgb.par_chunks_mut(px * 3).zip(self.depth_m.par_chunks_mut(px)).zip(self.envs.par_iter()).for_each_init(
-            Scratch::default,
-            |s, ((rgb, depth), e)| e.assets.renderer.render_into(cam, &cam.pose_of(&e.state), s, rgb, depth),
-        );
+        self.rgb
+            .par_chunks_mut(px * 3)
+            .zip(self.depth_m.par_chunks_mut(px))
+            .zip(self.envs.par_iter())
+            .for_each_init(Scratch::default, |s, ((rgb, depth), e)| {
+                e.assets
+                    .renderer
+                    .render_into(cam, &cam.pose_of(&e.state), s, rgb, depth)
+            });
     }
 }

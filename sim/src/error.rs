@@ -6,8 +6,9 @@ use std::path::PathBuf;
 pub enum SimError {
     #[error("{}: {msg}", path.display())]
     File { path: PathBuf, msg: String },
-    #[error("{}: {source}", path.display())]
-    Io { path: PathBuf, source: std::io::Error },
+    // `err` rather than `source`: the message already carries it, so error chains print it once.
+    #[error("{}: {err}", path.display())]
+    Io { path: PathBuf, err: std::io::Error },
     #[error("scene '{scene}': {msg}")]
     InvalidScene { scene: String, msg: String },
     #[error("{0}")]
@@ -16,10 +17,16 @@ pub enum SimError {
 
 impl SimError {
     pub fn file(path: impl Into<PathBuf>, msg: impl Into<String>) -> Self {
-        SimError::File { path: path.into(), msg: msg.into() }
+        SimError::File {
+            path: path.into(),
+            msg: msg.into(),
+        }
     }
     pub fn io(path: impl Into<PathBuf>, source: std::io::Error) -> Self {
-        SimError::Io { path: path.into(), source }
+        SimError::Io {
+            path: path.into(),
+            err: source,
+        }
     }
 }
 

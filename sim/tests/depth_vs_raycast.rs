@@ -30,7 +30,9 @@ fn rasterized_depth_matches_ray_casts_within_a_millimetre() {
                 .map(|idx| {
                     let (i, j) = (idx % w, idx / w);
                     let dir = pose.rotation * k.ray(i as f32 + 0.5, j as f32 + 0.5);
-                    world.raycast(pose.position, dir, 2.0 * MAX_DEPTH_M).unwrap_or(f32::INFINITY)
+                    world
+                        .raycast(pose.position, dir, 2.0 * MAX_DEPTH_M)
+                        .unwrap_or(f32::INFINITY)
                 })
                 .collect();
             for j in 1..h - 1 {
@@ -40,9 +42,14 @@ fn rasterized_depth_matches_ray_casts_within_a_millimetre() {
                         continue;
                     }
                     // Non-edge: no depth discontinuity to the four neighbours.
-                    let smooth = [cast[j * w + i - 1], cast[j * w + i + 1], cast[(j - 1) * w + i], cast[(j + 1) * w + i]]
-                        .iter()
-                        .all(|n| (n - c).abs() < 0.05 * c);
+                    let smooth = [
+                        cast[j * w + i - 1],
+                        cast[j * w + i + 1],
+                        cast[(j - 1) * w + i],
+                        cast[(j + 1) * w + i],
+                    ]
+                    .iter()
+                    .all(|n| (n - c).abs() < 0.05 * c);
                     if !smooth {
                         continue;
                     }
@@ -55,7 +62,14 @@ fn rasterized_depth_matches_ray_casts_within_a_millimetre() {
         }
     }
     let frac = good as f64 / total as f64;
-    println!("{good} of {total} non-edge pixels within 1 mm ({:.3}%)", 100.0 * frac);
+    println!(
+        "{good} of {total} non-edge pixels within 1 mm ({:.3}%)",
+        100.0 * frac
+    );
     assert!(total > 100_000, "enough pixels compared ({total})");
-    assert!(frac >= 0.99, "only {:.3}% of non-edge pixels within 1 mm", 100.0 * frac);
+    assert!(
+        frac >= 0.99,
+        "only {:.3}% of non-edge pixels within 1 mm",
+        100.0 * frac
+    );
 }

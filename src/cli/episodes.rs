@@ -28,27 +28,54 @@ pub struct Args {
 }
 
 /// Episodes of one scene of a split, deterministic in (seed, split, scene index).
-pub fn scene_episodes(split: Split, index: usize, per_scene: usize, seed: u64) -> Result<Vec<sim::task::episode::Episode>> {
+pub fn scene_episodes(
+    split: Split,
+    index: usize,
+    per_scene: usize,
+    seed: u64,
+) -> Result<Vec<sim::task::episode::Episode>> {
     let scene = split_scene(split, index)?;
     let name = scene.name.clone();
     let assets = SceneAssets::new(scene, Default::default(), Default::default())?;
-    let mut rng = Rng::derive(seed ^ sim::scene::apartment::scene_seed(split, index), 0xe915_0de5);
-    Ok(sample_episodes(&assets.grid, &name, per_scene, &EpisodeRules::default(), &mut rng).with_context(|| format!("sampling episodes in {name}"))?)
+    let mut rng = Rng::derive(
+        seed ^ sim::scene::apartment::scene_seed(split, index),
+        0xe915_0de5,
+    );
+    sample_episodes(
+        &assets.grid,
+        &name,
+        per_scene,
+        &EpisodeRules::default(),
+        &mut rng,
+    )
+    .with_context(|| format!("sampling episodes in {name}"))
 }
 
 pub fn run(a: Args) -> Result<()> {
     let split = Split::parse(&a.split)?;
-    let n = a.scenes.unwrap_or(split.scene_count()).clamp(1, split.scene_count());
-    let per_scene: Vec<Vec<_>> = (0..n).into_par_iter().map(|i| scene_episodes(split, i, a.per_scene, a.seed)).collect::<Result<_>>()?;
+    anyhow::ensure!(a.per_scene > 0, "--per-scene must be at least 1");
+    let n = a
+        .scenes
+        .unwrap_or(split.scene_count())
+        .clamp(1, split.scene_count());
+    let per_scene: Vec<Vec<_>> = (0..n)
+        .into_par_iter()
+        .map(|i| scene_episodes(split, i, a.per_scene, a.seed))
+        .collect::<Result<_>>()?;
     let mut episodes: Vec<_> = per_scene.into_iter().flatten().collect();
     for (i, e) in episodes.iter_mut().enumerate() {
         e.episode_id = i.to_string();
     }
-    let out = a.out.unwrap_or_else(|| PathBuf::from(format!("datasets/pointnav/{0}/{0}.json.gz", a.split)));
+    let out = a
+        .out
+        .unwrap_or_else(|| PathBuf::from(format!("datasets/pointnav/{0}/{0}.json.gz", a.split)));
     if let Some(dir) = out.parent() {
         std::fs::create_dir_all(dir).with_context(|| format!("creating {}", dir.display()))?;
     }
-    let geo: Vec<f32> = episodes.iter().filter_map(|e| e.info.as_ref().map(|i| i.geodesic_distance)).collect();
+    let geo: Vec<f32> = episodes
+        .iter()
+        .filter_map(|e| e.info.as_ref().map(|i| i.geodesic_distance))
+        .collect();
     let mean = geo.iter().sum::<f32>() / geo.len().max(1) as f32;
     let max = geo.iter().copied().fold(0.0, f32::max);
     write_episodes(&out, &EpisodeFile { episodes })?;

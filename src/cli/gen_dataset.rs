@@ -36,7 +36,17 @@ pub struct Args {
 
 pub fn run(a: Args) -> Result<()> {
     let split = Split::parse(&a.split)?;
-    let n_scenes = a.scenes.unwrap_or(split.scene_count()).clamp(1, split.scene_count());
+    // A chunk holds ~1,100 frames in memory while it is written.
+    anyhow::ensure!(
+        a.res.0 * a.res.1 <= 1024 * 1024,
+        "--res {}x{}: at most 1024x1024 pixels per frame for datasets",
+        a.res.0,
+        a.res.1
+    );
+    let n_scenes = a
+        .scenes
+        .unwrap_or(split.scene_count())
+        .clamp(1, split.scene_count());
     let cfg = GenConfig {
         steps: a.steps,
         seed: a.seed,
@@ -46,12 +56,33 @@ pub fn run(a: Args) -> Result<()> {
         actuation: ActuationNoise::from_cli(&a.actuation, a.noise_multiplier)?,
         ..Default::default()
     };
-    let out = a.out.unwrap_or_else(|| PathBuf::from(format!("datasets/vo-{}-{}x{}-s{}", a.split, a.res.0, a.res.1, a.seed)));
+    let out = a.out.unwrap_or_else(|| {
+        PathBuf::from(format!(
+            "datasets/vo-{}-{}x{}-s{}",
+            a.split, a.res.0, a.res.1, a.seed
+        ))
+    });
     let t = std::time::Instant::now();
-    match generate(&out, &cfg, a.shard, |i| Ok(split_scene(split, i)?), n_scenes)? {
+    match generate(
+        &out,
+        &cfg,
+        a.shard,
+        |i| Ok(split_scene(split, i)?),
+        n_scenes,
+    )? {
         Some(m) => {
-            let bytes: u64 = m.chunks.iter().map(|c| std::fs::metadata(out.join(&c.file)).map(|m| m.len()).unwrap_or(0)).sum();
-            let digest = m.chunks.iter().fold(0u64, |h, c| h.rotate_left(5) ^ c.crc32 as u64 ^ ((c.poses_crc32 as u64) << 32));
+            let bytes: u64 = m
+                .chunks
+                .iter()
+                .map(|c| {
+                    std::fs::metadata(out.join(&c.file))
+                        .map(|m| m.len())
+                        .unwrap_or(0)
+                })
+                .sum();
+            let digest = m.chunks.iter().fold(0u64, |h, c| {
+                h.rotate_left(5) ^ c.crc32 as u64 ^ ((c.poses_crc32 as u64) << 32)
+            });
             println!(
                 "dataset {}: {} steps, {} frames, {} trajectories, {} chunks, {:.2} GB, checksum digest {digest:016x}, {:.1} s",
                 out.display(),
@@ -63,7 +94,12 @@ pub fn run(a: Args) -> Result<()> {
                 t.elapsed().as_secs_f64()
             );
         }
-        None => println!("shard {}/{} done; other shards' chunks are still missing from {}", a.shard.index, a.shard.count, out.display()),
+        None => println!(
+            "shard {}/{} done; other shards' chunks are still missing from {}",
+            a.shard.index,
+            a.shard.count,
+            out.display()
+        ),
     }
     Ok(())
 }

@@ -10,7 +10,11 @@ use anyhow::Result;
 use clap::{Parser, Subcommand};
 
 #[derive(Parser)]
-#[command(name = "uvonav", version, about = "GPS-free PointGoal navigation: simulator, unsupervised VO, action integration, policy")]
+#[command(
+    name = "uvonav",
+    version,
+    about = "GPS-free PointGoal navigation: simulator, unsupervised VO, action integration, policy"
+)]
 struct Cli {
     #[command(subcommand)]
     command: Command,
@@ -39,8 +43,13 @@ pub fn run() -> Result<()> {
 
 /// Parses `WxH`, e.g. `256x256`.
 pub(crate) fn parse_res(s: &str) -> Result<(usize, usize), String> {
-    let (w, h) = s.split_once(['x', 'X']).ok_or_else(|| format!("'{s}': expected WxH, e.g. 341x192"))?;
-    let (w, h): (usize, usize) = (w.parse().map_err(|e| format!("width '{w}': {e}"))?, h.parse().map_err(|e| format!("height '{h}': {e}"))?);
+    let (w, h) = s
+        .split_once(['x', 'X'])
+        .ok_or_else(|| format!("'{s}': expected WxH, e.g. 341x192"))?;
+    let (w, h): (usize, usize) = (
+        w.parse().map_err(|e| format!("width '{w}': {e}"))?,
+        h.parse().map_err(|e| format!("height '{h}': {e}"))?,
+    );
     if w == 0 || h == 0 || w > 4096 || h > 4096 {
         return Err(format!("'{s}': width and height must be in 1..=4096"));
     }

@@ -11,7 +11,7 @@ use sim::nav::{GeodesicField, ShortestPathFollower};
 use sim::noise::actuation::ActuationNoise;
 use sim::render::CameraSpec;
 use sim::rng::Rng;
-use sim::task::episode::{read_episodes, sample_episodes, Episode, EpisodeRules};
+use sim::task::episode::{check_episode, read_episodes, sample_episodes, Episode, EpisodeRules};
 use std::path::PathBuf;
 
 #[derive(Parser)]
@@ -29,7 +29,8 @@ pub struct Args {
     episode_id: String,
     #[arg(long, default_value = "341x192", value_parser = super::parse_res)]
     res: (usize, usize),
-    #[arg(long, default_value_t = 70.0)]
+    /// Horizontal field of view in degrees, in (0, 180).
+    #[arg(long, default_value_t = 70.0, value_parser = parse_hfov, allow_hyphen_values = true)]
     hfov: f32,
     #[arg(long, default_value = "out/render")]
     out: PathBuf,
@@ -41,24 +42,48 @@ pub fn run(a: Args) -> Result<()> {
     let scene = crate::scenes::load(&a.scene, a.z_up)?;
     let name = scene.name.clone();
     let assets = SceneAssets::new(scene, Default::default(), Default::default())?;
-    std::fs::create_dir_all(&a.out).with_context(|| format!("creating {}", a.out.display()))?;
     let (state, episode) = match (&a.pose, &a.episodes) {
         (Some(p), _) => (parse_pose(p, &assets)?, None),
         (None, Some(f)) => {
             let file = read_episodes(f)?;
-            let e = file.episodes.into_iter().find(|e| e.episode_id == a.episode_id).with_context(|| format!("{}: no episode '{}'", f.display(), a.episode_id))?;
+            let e = file
+                .episodes
+                .into_iter()
+                .find(|e| e.episode_id == a.episode_id)
+                .with_context(|| format!("{}: no episode '{}'", f.display(), a.episode_id))?;
+            if !same_scene(&e.scene_id, &name) {
+                bail!("{}: episode '{}' belongs to scene '{}', not to '{}' (pass that scene with --scene)", f.display(), e.episode_id, e.scene_id, name);
+            }
+            check_episode(&assets.grid, &e).map_err(|m| {
+                anyhow::anyhow!(
+                    "{}: episode '{}' does not fit scene '{name}': {m}",
+                    f.display(),
+                    e.episode_id
+                )
+            })?;
             (e.start_state(), Some(e))
         }
         (None, None) => {
             let mut rng = Rng::new(0);
-            let e = sample_episodes(&assets.grid, &name, 1, &EpisodeRules::default(), &mut rng)?.remove(0);
+            let e = sample_episodes(&assets.grid, &name, 1, &EpisodeRules::default(), &mut rng)?
+                .remove(0);
             (e.start_state(), Some(e))
         }
     };
-    let cam = CameraSpec { hfov_deg: a.hfov, ..CameraSpec::new(a.res.0, a.res.1) };
+    std::fs::create_dir_all(&a.out).with_context(|| format!("creating {}", a.out.display()))?;
+    let cam = CameraSpec {
+        hfov_deg: a.hfov,
+        ..CameraSpec::new(a.res.0, a.res.1)
+    };
     let f = assets.renderer.render(&cam, &cam.pose_of(&state));
     viz::save_rgb(&f.rgb, f.width, f.height, &a.out.join("rgb.png"))?;
-    viz::save_depth_color(&f.depth_m, f.width, f.height, sim::render::MAX_DEPTH_M, &a.out.join("depth.png"))?;
+    viz::save_depth_color(
+        &f.depth_m,
+        f.width,
+        f.height,
+        sim::render::MAX_DEPTH_M,
+        &a.out.join("depth.png"),
+    )?;
     viz::save_depth_mm16(&f.depth_m, f.width, f.height, &a.out.join("depth_mm.png"))?;
     let map = draw_map(&assets, &state, episode.as_ref())?;
     map.save(&a.out.join("map.png"))?;
@@ -74,19 +99,49 @@ pub fn run(a: Args) -> Result<()> {
     Ok(())
 }
 
+fn parse_hfov(s: &str) -> Result<f32, String> {
+    let v: f32 = s.parse().map_err(|e| format!("'{s}': {e}"))?;
+    if !(v > 0.0 && v < 180.0) {
+        return Err(format!(
+            "'{s}': the field of view must be in (0, 180) degrees"
+        ));
+    }
+    Ok(v)
+}
+
+/// Episode files name scenes as habitat does (a path such as `data/scene_datasets/gibson/X.glb`);
+/// a scene matches when the names agree or, for mesh files, their file names do.
+fn same_scene(scene_id: &str, name: &str) -> bool {
+    let file = |s: &str| std::path::Path::new(s).file_name().map(|f| f.to_owned());
+    scene_id == name || (scene_id.contains('.') && file(scene_id) == file(name))
+}
+
 fn parse_pose(s: &str, assets: &SceneAssets) -> Result<AgentState> {
-    let v: Vec<f32> = s.split(',').map(|t| t.trim().parse::<f32>()).collect::<Result<_, _>>().with_context(|| format!("--pose '{s}': expected x,z,yaw_deg"))?;
-    let [x, z, yaw] = v[..] else { bail!("--pose '{s}': expected three numbers x,z,yaw_deg") };
+    let v: Vec<f32> = s
+        .split(',')
+        .map(|t| t.trim().parse::<f32>())
+        .collect::<Result<_, _>>()
+        .with_context(|| format!("--pose '{s}': expected x,z,yaw_deg"))?;
+    let [x, z, yaw] = v[..] else {
+        bail!("--pose '{s}': expected three numbers x,z,yaw_deg")
+    };
     if !(x.is_finite() && z.is_finite() && yaw.is_finite()) {
         bail!("--pose '{s}': values must be finite");
     }
     let top = assets.grid.floor_y + 1.0;
-    let y = assets.world.floor_below(Vec3::new(x, top, z), 3.0).with_context(|| format!("--pose '{s}': no floor under x={x}, z={z}"))?;
+    let y = assets
+        .world
+        .floor_below(Vec3::new(x, top, z), 3.0)
+        .with_context(|| format!("--pose '{s}': no floor under x={x}, z={z}"))?;
     Ok(AgentState::new(Vec3::new(x, y, z), yaw.to_radians()))
 }
 
 /// The map: geodesic field to the goal, the geodesic path, the noiseless expert's path, start, goal.
-fn draw_map(assets: &SceneAssets, state: &AgentState, episode: Option<&Episode>) -> Result<TopDown> {
+fn draw_map(
+    assets: &SceneAssets,
+    state: &AgentState,
+    episode: Option<&Episode>,
+) -> Result<TopDown> {
     let Some(e) = episode else {
         let mut m = TopDown::new(&assets.grid, None, 800);
         m.agent(state.position, state.yaw_rad, [40, 170, 60]);
@@ -96,7 +151,10 @@ fn draw_map(assets: &SceneAssets, state: &AgentState, episode: Option<&Episode>)
     let field = GeodesicField::compute(&assets.grid, goal);
     let mut m = TopDown::new(&assets.grid, Some(&field), 800);
     m.polyline(&field.path(state.position), [250, 250, 250]);
-    let env = EnvConfig { actuation: ActuationNoise::noiseless(), ..Default::default() };
+    let env = EnvConfig {
+        actuation: ActuationNoise::noiseless(),
+        ..Default::default()
+    };
     let expert = ShortestPathFollower::default();
     let mut s = *state;
     let mut path = vec![s.position];

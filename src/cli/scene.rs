@@ -36,15 +36,29 @@ pub fn run(a: Args) -> Result<()> {
     match a.cmd {
         Cmd::Export { scene, out, z_up } => {
             let s = crate::scenes::load(&scene, z_up)?;
+            if let Some(dir) = out.parent().filter(|d| !d.as_os_str().is_empty()) {
+                std::fs::create_dir_all(dir)
+                    .map_err(|e| anyhow::anyhow!("creating {}: {e}", dir.display()))?;
+            }
             sim::scene::export::export_obj(&s, &out)?;
-            println!("wrote {} ({} triangles, {} textures)", out.display(), s.triangle_count(), s.textures.len());
+            println!(
+                "wrote {} ({} triangles, {} textures)",
+                out.display(),
+                s.triangle_count(),
+                s.textures.len()
+            );
         }
         Cmd::Info { scene, z_up } => {
             let s = crate::scenes::load(&scene, z_up)?;
             let b = s.aabb();
             let assets = sim::env::SceneAssets::new(s, Default::default(), Default::default())?;
             let g = &assets.grid;
-            println!("scene {}: {} triangles, {} textures", scene, assets.scene.triangle_count(), assets.scene.textures.len());
+            println!(
+                "scene {}: {} triangles, {} textures",
+                scene,
+                assets.scene.triangle_count(),
+                assets.scene.textures.len()
+            );
             println!("bounds: {} .. {} m", b.min, b.max);
             println!(
                 "navigation grid: {}x{} cells of {} m at floor y = {:.3} m, navigable {:.1} m2, {} islands",

@@ -66,19 +66,36 @@ impl Layout {
         let rgb = align64(table + 8 * frames);
         let depth = align64(rgb + frames * width * height * 3);
         let total = depth + frames * width * height * 2;
-        Self { width, height, frames, table, rgb, depth, total }
+        Self {
+            width,
+            height,
+            frames,
+            table,
+            rgb,
+            depth,
+            total,
+        }
     }
 }
 
 /// Serialises one chunk into memory (the caller checksums and writes it).
-pub fn encode_chunk(w: usize, h: usize, frames: &[FrameInfo], rgb: &[u8], depth_m: &[f32]) -> Vec<u8> {
+pub fn encode_chunk(
+    w: usize,
+    h: usize,
+    frames: &[FrameInfo],
+    rgb: &[u8],
+    depth_m: &[f32],
+) -> Vec<u8> {
     let n = frames.len();
     assert_eq!(rgb.len(), n * w * h * 3);
     assert_eq!(depth_m.len(), n * w * h);
     let l = Layout::new(w, h, n);
     let mut out = vec![0u8; l.total];
     out[..8].copy_from_slice(MAGIC);
-    for (i, v) in [VERSION, w as u32, h as u32, n as u32, DEPTH_SCALE].iter().enumerate() {
+    for (i, v) in [VERSION, w as u32, h as u32, n as u32, DEPTH_SCALE]
+        .iter()
+        .enumerate()
+    {
         out[8 + 4 * i..12 + 4 * i].copy_from_slice(&v.to_le_bytes());
     }
     for (i, f) in frames.iter().enumerate() {
@@ -97,7 +114,11 @@ pub fn encode_chunk(w: usize, h: usize, frames: &[FrameInfo], rgb: &[u8], depth_
 }
 
 pub fn encode_poses(poses: &[PoseRecord]) -> Vec<u8> {
-    poses.iter().flat_map(|p| [p.position[0], p.position[1], p.position[2], p.yaw_rad]).flat_map(f32::to_le_bytes).collect()
+    poses
+        .iter()
+        .flat_map(|p| [p.position[0], p.position[1], p.position[2], p.yaw_rad])
+        .flat_map(f32::to_le_bytes)
+        .collect()
 }
 
 /// Writes `bytes` to `path` atomically (a temporary file renamed into place), so that a killed run
@@ -105,9 +126,11 @@ pub fn encode_poses(poses: &[PoseRecord]) -> Vec<u8> {
 pub fn write_atomic(path: &Path, bytes: &[u8]) -> Result<()> {
     let tmp = path.with_extension("tmp");
     let mut f = File::create(&tmp).with_context(|| format!("creating {}", tmp.display()))?;
-    f.write_all(bytes).with_context(|| format!("writing {}", tmp.display()))?;
+    f.write_all(bytes)
+        .with_context(|| format!("writing {}", tmp.display()))?;
     f.sync_all().ok();
-    std::fs::rename(&tmp, path).with_context(|| format!("renaming {} to {}", tmp.display(), path.display()))
+    std::fs::rename(&tmp, path)
+        .with_context(|| format!("renaming {} to {}", tmp.display(), path.display()))
 }
 
 pub fn crc32(bytes: &[u8]) -> u32 {
@@ -141,27 +164,41 @@ pub struct Chunk {
 impl Chunk {
     /// Reads and validates a chunk; `expect_crc` (from the manifest) is checked when given.
     pub fn read(path: &Path, expect_crc: Option<u32>) -> Result<Chunk> {
-        let bytes = std::fs::read(path).with_context(|| format!("reading dataset chunk {}", path.display()))?;
+        let bytes = std::fs::read(path)
+            .with_context(|| format!("reading dataset chunk {}", path.display()))?;
         let ctx = |m: String| anyhow::anyhow!("dataset chunk {}: {m}", path.display());
         if bytes.len() < HEADER_BYTES || &bytes[..8] != MAGIC {
-            return Err(ctx(format!("not a uvonav chunk (bad magic or {} bytes)", bytes.len())));
+            return Err(ctx(format!(
+                "not a uvonav chunk (bad magic or {} bytes)",
+                bytes.len()
+            )));
         }
-        let word = |i: usize| u32::from_le_bytes(bytes[8 + 4 * i..12 + 4 * i].try_into().unwrap()) as usize;
+        let word = |i: usize| {
+            u32::from_le_bytes(bytes[8 + 4 * i..12 + 4 * i].try_into().unwrap()) as usize
+        };
         let (version, w, h, n, scale) = (word(0) as u32, word(1), word(2), word(3), word(4) as u32);
         if version != VERSION || scale != DEPTH_SCALE {
-            return Err(ctx(format!("version {version} / depth scale {scale}, expected {VERSION} / {DEPTH_SCALE}")));
+            return Err(ctx(format!(
+                "version {version} / depth scale {scale}, expected {VERSION} / {DEPTH_SCALE}"
+            )));
         }
         if w == 0 || h == 0 || w > 8192 || h > 8192 || n > 10_000_000 {
             return Err(ctx(format!("implausible header: {w}x{h}, {n} frames")));
         }
         let layout = Layout::new(w, h, n);
         if bytes.len() != layout.total {
-            return Err(ctx(format!("truncated or padded: {} bytes, the header implies {}", bytes.len(), layout.total)));
+            return Err(ctx(format!(
+                "truncated or padded: {} bytes, the header implies {}",
+                bytes.len(),
+                layout.total
+            )));
         }
         if let Some(c) = expect_crc {
             let got = crc32(&bytes);
             if got != c {
-                return Err(ctx(format!("checksum {got:08x} differs from the manifest's {c:08x}")));
+                return Err(ctx(format!(
+                    "checksum {got:08x} differs from the manifest's {c:08x}"
+                )));
             }
         }
         let frames = (0..n)
@@ -175,7 +212,12 @@ impl Chunk {
                 }
             })
             .collect();
-        Ok(Chunk { path: path.to_owned(), layout, frames, bytes })
+        Ok(Chunk {
+            path: path.to_owned(),
+            layout,
+            frames,
+            bytes,
+        })
     }
 
     /// RGB of frame `i`: `h * w * 3` bytes.
@@ -196,14 +238,35 @@ impl Chunk {
 
 /// Reads a pose file (evaluation only).
 pub fn read_poses(path: &Path, frames: usize) -> Result<Vec<PoseRecord>> {
-    let bytes = std::fs::read(path).with_context(|| format!("reading pose file {}", path.display()))?;
+    let bytes =
+        std::fs::read(path).with_context(|| format!("reading pose file {}", path.display()))?;
     if bytes.len() != frames * 16 {
-        bail!("pose file {}: {} bytes, expected {} for {frames} frames", path.display(), bytes.len(), frames * 16);
+        bail!(
+            "pose file {}: {} bytes, expected {} for {frames} frames",
+            path.display(),
+            bytes.len(),
+            frames * 16
+        );
     }
-    let f: Vec<f32> = bytes.chunks_exact(4).map(|b| f32::from_le_bytes(b.try_into().unwrap())).collect();
-    let poses: Vec<PoseRecord> = f.chunks_exact(4).map(|p| PoseRecord { position: [p[0], p[1], p[2]], yaw_rad: p[3] }).collect();
-    if let Some(i) = poses.iter().position(|p| !p.position.iter().all(|v| v.is_finite()) || !p.yaw_rad.is_finite()) {
-        bail!("pose file {}: frame {i} has a non-finite pose", path.display());
+    let f: Vec<f32> = bytes
+        .chunks_exact(4)
+        .map(|b| f32::from_le_bytes(b.try_into().unwrap()))
+        .collect();
+    let poses: Vec<PoseRecord> = f
+        .chunks_exact(4)
+        .map(|p| PoseRecord {
+            position: [p[0], p[1], p[2]],
+            yaw_rad: p[3],
+        })
+        .collect();
+    if let Some(i) = poses
+        .iter()
+        .position(|p| !p.position.iter().all(|v| v.is_finite()) || !p.yaw_rad.is_finite())
+    {
+        bail!(
+            "pose file {}: frame {i} has a non-finite pose",
+            path.display()
+        );
     }
     Ok(poses)
 }
@@ -216,8 +279,18 @@ mod tests {
     fn chunk_round_trip_and_truncation_is_reported() {
         let (w, h) = (5, 3);
         let frames = vec![
-            FrameInfo { trajectory: 7, index: 0, action: NO_ACTION, collided: false },
-            FrameInfo { trajectory: 7, index: 1, action: 1, collided: true },
+            FrameInfo {
+                trajectory: 7,
+                index: 0,
+                action: NO_ACTION,
+                collided: false,
+            },
+            FrameInfo {
+                trajectory: 7,
+                index: 1,
+                action: 1,
+                collided: true,
+            },
         ];
         let rgb: Vec<u8> = (0..2 * w * h * 3).map(|i| i as u8).collect();
         let depth: Vec<f32> = (0..2 * w * h).map(|i| i as f32 * 0.25).collect();
@@ -231,9 +304,15 @@ mod tests {
         assert_eq!(c.depth_m(1), depth[w * h..].to_vec());
         std::fs::write(&p, &bytes[..bytes.len() - 10]).unwrap();
         let e = format!("{:#}", Chunk::read(&p, None).err().unwrap());
-        assert!(e.contains("chunk-00000.uvd") && e.contains("truncated"), "{e}");
+        assert!(
+            e.contains("chunk-00000.uvd") && e.contains("truncated"),
+            "{e}"
+        );
         std::fs::write(&p, &bytes).unwrap();
-        let e = format!("{:#}", Chunk::read(&p, Some(crc32(&bytes) ^ 1)).err().unwrap());
+        let e = format!(
+            "{:#}",
+            Chunk::read(&p, Some(crc32(&bytes) ^ 1)).err().unwrap()
+        );
         assert!(e.contains("checksum"), "{e}");
     }
 }

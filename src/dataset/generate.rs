@@ -84,25 +84,44 @@ pub struct Trajectory {
 }
 
 /// Plans the trajectories of one goal group.
-fn plan_group(assets: &SceneAssets, scene: usize, cfg: &GenConfig, env: &EnvConfig, group: u64) -> Vec<Trajectory> {
+fn plan_group(
+    assets: &SceneAssets,
+    scene: usize,
+    cfg: &GenConfig,
+    env: &EnvConfig,
+    group: u64,
+) -> Vec<Trajectory> {
     let mut rng = Rng::derive(cfg.seed, group);
     let grid = &assets.grid;
     let expert = ShortestPathFollower::default();
     for _attempt in 0..20 {
-        let Some(goal) = grid.sample_navigable(&mut rng) else { return vec![] };
+        let Some(goal) = grid.sample_navigable(&mut rng) else {
+            return vec![];
+        };
         let field = GeodesicField::compute(grid, goal);
         let mut out = Vec::new();
         for _ in 0..cfg.starts_per_goal * 10 {
             if out.len() == cfg.starts_per_goal {
                 break;
             }
-            let Some(start) = grid.sample_navigable(&mut rng) else { break };
+            let Some(start) = grid.sample_navigable(&mut rng) else {
+                break;
+            };
             let d = field.distance(start);
             if !(1.0..=30.0).contains(&d) {
                 continue;
             }
             let yaw = rng.range(0.0, std::f64::consts::TAU) as f32;
-            out.push(run_expert(assets, &field, &expert, env, cfg, scene, AgentState::new(start, yaw), &mut rng));
+            out.push(run_expert(
+                assets,
+                &field,
+                &expert,
+                env,
+                cfg,
+                scene,
+                AgentState::new(start, yaw),
+                &mut rng,
+            ));
         }
         if !out.is_empty() {
             return out;
@@ -124,7 +143,11 @@ fn run_expert(
 ) -> Trajectory {
     let skip = rng.below(cfg.max_skip.max(1));
     let len = cfg.min_len + rng.below(cfg.max_len + 1 - cfg.min_len);
-    let mut t = Trajectory { scene, poses: vec![], steps: vec![] };
+    let mut t = Trajectory {
+        scene,
+        poses: vec![],
+        steps: vec![],
+    };
     for k in 0..skip + len {
         if k == skip {
             t.poses.push(state);
@@ -144,7 +167,10 @@ fn run_expert(
 
 /// Plans trajectories until `cfg.steps` steps; the last one is cut to land exactly on the count.
 pub fn plan(scenes: &[Arc<SceneAssets>], cfg: &GenConfig) -> Result<Vec<Trajectory>> {
-    let env = EnvConfig { actuation: cfg.actuation.clone(), ..Default::default() };
+    let env = EnvConfig {
+        actuation: cfg.actuation,
+        ..Default::default()
+    };
     let mut out: Vec<Trajectory> = Vec::new();
     let mut steps = 0;
     let mut next_group = 0u64;
@@ -159,7 +185,10 @@ pub fn plan(scenes: &[Arc<SceneAssets>], cfg: &GenConfig) -> Result<Vec<Trajecto
             .collect();
         next_group += batch;
         if groups.iter().all(|g| g.is_empty()) && out.is_empty() && next_group > 10 * batch {
-            bail!("no trajectory could be planned in split '{}': are its scenes navigable?", cfg.split);
+            bail!(
+                "no trajectory could be planned in split '{}': are its scenes navigable?",
+                cfg.split
+            );
         }
         for t in groups.into_iter().flatten().filter(|t| !t.steps.is_empty()) {
             if steps >= cfg.steps {
@@ -181,25 +210,47 @@ fn chunk_name(c: usize) -> (String, String) {
 }
 
 /// Renders and writes chunk `c` (trajectories `trajs`, whose global ids start at `first_id`).
-fn write_chunk(dir: &Path, c: usize, first_id: usize, trajs: &[Trajectory], scenes: &[Arc<SceneAssets>], cam: &CameraSpec) -> Result<ChunkEntry> {
+fn write_chunk(
+    dir: &Path,
+    c: usize,
+    first_id: usize,
+    trajs: &[Trajectory],
+    scenes: &[Arc<SceneAssets>],
+    cam: &CameraSpec,
+) -> Result<ChunkEntry> {
     let (w, h) = (cam.width, cam.height);
     let mut frames = Vec::new();
     let mut poses = Vec::new();
     let mut jobs = Vec::new();
     for (k, t) in trajs.iter().enumerate() {
         for (i, p) in t.poses.iter().enumerate() {
-            let (action, collided) = if i == 0 { (NO_ACTION, false) } else { (t.steps[i - 1].0.id(), t.steps[i - 1].1) };
-            frames.push(FrameInfo { trajectory: (first_id + k) as u32, index: i as u16, action, collided });
-            poses.push(PoseRecord { position: p.position.to_array(), yaw_rad: p.yaw_rad });
+            let (action, collided) = if i == 0 {
+                (NO_ACTION, false)
+            } else {
+                (t.steps[i - 1].0.id(), t.steps[i - 1].1)
+            };
+            frames.push(FrameInfo {
+                trajectory: (first_id + k) as u32,
+                index: i as u16,
+                action,
+                collided,
+            });
+            poses.push(PoseRecord {
+                position: p.position.to_array(),
+                yaw_rad: p.yaw_rad,
+            });
             jobs.push((t.scene, cam.pose_of(p)));
         }
     }
     let n = frames.len();
     let mut rgb = vec![0u8; n * w * h * 3];
     let mut depth = vec![0f32; n * w * h];
-    rgb.par_chunks_mut(w * h * 3).zip(depth.par_chunks_mut(w * h)).zip(jobs.par_iter()).for_each_init(Scratch::default, |s, ((rgb, d), (scene, pose))| {
-        scenes[*scene].renderer.render_into(cam, pose, s, rgb, d)
-    });
+    rgb.par_chunks_mut(w * h * 3)
+        .zip(depth.par_chunks_mut(w * h))
+        .zip(jobs.par_iter())
+        .for_each_init(Scratch::default, |s, ((rgb, d), (scene, pose))| {
+            scenes[*scene].renderer.render_into(cam, pose, s, rgb, d)
+        });
     let bytes = format::encode_chunk(w, h, &frames, &rgb, &depth);
     let pose_bytes = format::encode_poses(&poses);
     let (file, poses_file) = chunk_name(c);
@@ -215,7 +266,10 @@ fn write_chunk(dir: &Path, c: usize, first_id: usize, trajs: &[Trajectory], scen
     format::write_atomic(&dir.join(&poses_file), &pose_bytes)?;
     format::write_atomic(&dir.join(&file), &bytes)?;
     // The entry is written last: its presence marks the chunk complete for a resumed run.
-    format::write_atomic(&dir.join(format!("{file}.json")), serde_json::to_string(&entry)?.as_bytes())?;
+    format::write_atomic(
+        &dir.join(format!("{file}.json")),
+        serde_json::to_string(&entry)?.as_bytes(),
+    )?;
     Ok(entry)
 }
 
@@ -239,19 +293,33 @@ impl std::str::FromStr for Shard {
 }
 
 /// Generates (or resumes) the dataset in `dir`. Returns the manifest once every chunk exists.
-pub fn generate(dir: &Path, cfg: &GenConfig, shard: Shard, scene_loader: impl Fn(usize) -> Result<sim::scene::Scene> + Sync, n_scenes: usize) -> Result<Option<Manifest>> {
+pub fn generate(
+    dir: &Path,
+    cfg: &GenConfig,
+    shard: Shard,
+    scene_loader: impl Fn(usize) -> Result<sim::scene::Scene> + Sync,
+    n_scenes: usize,
+) -> Result<Option<Manifest>> {
     std::fs::create_dir_all(dir).with_context(|| format!("creating {}", dir.display()))?;
     let cfg_path = dir.join("config.json");
     let cfg_json = serde_json::to_string_pretty(cfg)?;
     match std::fs::read_to_string(&cfg_path) {
-        Ok(old) if old != cfg_json => bail!("{} holds a dataset of another configuration; choose another --out or delete it", dir.display()),
+        Ok(old) if old != cfg_json => bail!(
+            "{} holds a dataset of another configuration; choose another --out or delete it",
+            dir.display()
+        ),
         Ok(_) => {}
         Err(_) => format::write_atomic(&cfg_path, cfg_json.as_bytes())?,
     }
     let manifest_path = dir.join("manifest.json");
     if let Ok(m) = std::fs::read_to_string(&manifest_path) {
-        let m: Manifest = serde_json::from_str(&m).with_context(|| format!("parsing {}", manifest_path.display()))?;
-        eprintln!("{} is complete ({} steps); nothing to do", dir.display(), m.steps);
+        let m: Manifest = serde_json::from_str(&m)
+            .with_context(|| format!("parsing {}", manifest_path.display()))?;
+        eprintln!(
+            "{} is complete ({} steps); nothing to do",
+            dir.display(),
+            m.steps
+        );
         return Ok(Some(m));
     }
     let mut progress = Progress::new("scenes", n_scenes);
@@ -259,17 +327,34 @@ pub fn generate(dir: &Path, cfg: &GenConfig, shard: Shard, scene_loader: impl Fn
         .into_par_iter()
         .map(|i| -> Result<Arc<SceneAssets>> {
             let scene = scene_loader(i)?;
-            Ok(Arc::new(SceneAssets::new(scene, Default::default(), Default::default())?))
+            Ok(Arc::new(SceneAssets::new(
+                scene,
+                Default::default(),
+                Default::default(),
+            )?))
         })
         .collect::<Result<_>>()?;
     progress.finish(n_scenes);
     let trajs = plan(&scenes, cfg)?;
-    let cam = CameraSpec { hfov_deg: cfg.hfov_deg, ..CameraSpec::new(cfg.width, cfg.height) };
+    let cam = CameraSpec {
+        hfov_deg: cfg.hfov_deg,
+        ..CameraSpec::new(cfg.width, cfg.height)
+    };
     let per = cfg.trajectories_per_chunk.max(1);
     let n_chunks = trajs.len().div_ceil(per);
     let entry_path = |c: usize| dir.join(format!("{}.json", chunk_name(c).0));
-    let todo: Vec<usize> = (0..n_chunks).filter(|c| c % shard.count == shard.index && !entry_path(*c).exists()).collect();
-    let total_steps: usize = todo.iter().map(|&c| trajs[c * per..((c + 1) * per).min(trajs.len())].iter().map(|t| t.steps.len()).sum::<usize>()).sum();
+    let todo: Vec<usize> = (0..n_chunks)
+        .filter(|c| c % shard.count == shard.index && !entry_path(*c).exists())
+        .collect();
+    let total_steps: usize = todo
+        .iter()
+        .map(|&c| {
+            trajs[c * per..((c + 1) * per).min(trajs.len())]
+                .iter()
+                .map(|t| t.steps.len())
+                .sum::<usize>()
+        })
+        .sum();
     let mut progress = Progress::new("steps", total_steps);
     let mut done = 0;
     for &c in &todo {
@@ -282,8 +367,13 @@ pub fn generate(dir: &Path, cfg: &GenConfig, shard: Shard, scene_loader: impl Fn
     // The manifest is written by whichever run finds every chunk present.
     let mut chunks = Vec::new();
     for c in 0..n_chunks {
-        let Ok(s) = std::fs::read_to_string(entry_path(c)) else { return Ok(None) };
-        chunks.push(serde_json::from_str::<ChunkEntry>(&s).with_context(|| format!("parsing {}", entry_path(c).display()))?);
+        let Ok(s) = std::fs::read_to_string(entry_path(c)) else {
+            return Ok(None);
+        };
+        chunks.push(
+            serde_json::from_str::<ChunkEntry>(&s)
+                .with_context(|| format!("parsing {}", entry_path(c).display()))?,
+        );
     }
     let m = Manifest {
         format: "uvonav-vo-dataset".into(),
@@ -302,8 +392,10 @@ pub fn generate(dir: &Path, cfg: &GenConfig, shard: Shard, scene_loader: impl Fn
 /// Opens a finished dataset: its manifest and chunk paths.
 pub fn read_manifest(dir: &Path) -> Result<(Manifest, Vec<PathBuf>)> {
     let p = dir.join("manifest.json");
-    let s = std::fs::read_to_string(&p).with_context(|| format!("reading {} (is the dataset complete?)", p.display()))?;
-    let m: Manifest = serde_json::from_str(&s).with_context(|| format!("parsing {}", p.display()))?;
+    let s = std::fs::read_to_string(&p)
+        .with_context(|| format!("reading {} (is the dataset complete?)", p.display()))?;
+    let m: Manifest =
+        serde_json::from_str(&s).with_context(|| format!("parsing {}", p.display()))?;
     let paths = m.chunks.iter().map(|c| dir.join(&c.file)).collect();
     Ok((m, paths))
 }

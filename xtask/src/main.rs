@@ -3,7 +3,7 @@
 use anyhow::{bail, Result};
 use clap::{Parser, Subcommand};
 use sim::env::SceneAssets;
-use sim::render::{CameraSpec, CameraPose};
+use sim::render::{CameraPose, CameraSpec};
 use sim::rng::Rng;
 use sim::scene::apartment::{split_scene, Split};
 use std::time::Instant;
@@ -30,7 +30,11 @@ enum Cmd {
 
 fn main() -> Result<()> {
     match Cli::parse().cmd {
-        Cmd::Bench { name, scene, seconds } => match name.as_str() {
+        Cmd::Bench {
+            name,
+            scene,
+            seconds,
+        } => match name.as_str() {
             "render" => bench_render(&scene, seconds),
             other => bail!("unknown benchmark '{other}' (known: render)"),
         },
@@ -40,7 +44,9 @@ fn main() -> Result<()> {
 /// RGB-D frames per second over random navigable poses of a scene, rendered in batches of 64
 /// (as the batched environment does) on all cores.
 fn bench_render(scene: &str, seconds: f64) -> Result<()> {
-    let (split, index) = scene.split_once('/').ok_or_else(|| anyhow::anyhow!("--scene: expected split/index"))?;
+    let (split, index) = scene
+        .split_once('/')
+        .ok_or_else(|| anyhow::anyhow!("--scene: expected split/index"))?;
     let s = split_scene(Split::parse(split)?, index.parse()?)?;
     let assets = SceneAssets::new(s, Default::default(), Default::default())?;
     println!(
@@ -55,14 +61,19 @@ fn bench_render(scene: &str, seconds: f64) -> Result<()> {
         let cam = CameraSpec::new(w, h);
         let poses: Vec<CameraPose> = (0..batch * 16)
             .map(|_| {
-                let p = assets.grid.sample_navigable(&mut rng).expect("navigable cell");
+                let p = assets
+                    .grid
+                    .sample_navigable(&mut rng)
+                    .expect("navigable cell");
                 let yaw = rng.range(0.0, std::f64::consts::TAU) as f32;
                 cam.pose_of(&sim::agent::AgentState::new(p, yaw))
             })
             .collect();
         let mut rgb = vec![0u8; batch * w * h * 3];
         let mut depth = vec![0f32; batch * w * h];
-        assets.renderer.render_batch(&cam, &poses[..batch], &mut rgb, &mut depth); // warm-up
+        assets
+            .renderer
+            .render_batch(&cam, &poses[..batch], &mut rgb, &mut depth); // warm-up
         let t = Instant::now();
         let mut frames = 0;
         let mut k = 0;
@@ -72,7 +83,10 @@ fn bench_render(scene: &str, seconds: f64) -> Result<()> {
             frames += batch;
             k += 1;
         }
-        println!("render {w}x{h} rgbd: {:.0} frames/s", frames as f64 / t.elapsed().as_secs_f64());
+        println!(
+            "render {w}x{h} rgbd: {:.0} frames/s",
+            frames as f64 / t.elapsed().as_secs_f64()
+        );
         // Where the time goes, on one thread: scan conversion vs shading.
         let mut scratch = sim::render::raster::Scratch::default();
         let (mut t_raster, mut t_shade) = (0.0, 0.0);
@@ -81,7 +95,13 @@ fn bench_render(scene: &str, seconds: f64) -> Result<()> {
             let t0 = Instant::now();
             sim::render::raster::rasterize(&assets.renderer, &cam, p, &mut scratch);
             let t1 = Instant::now();
-            sim::render::shade::shade(&assets.renderer, &cam, &scratch, &mut rgb[..w * h * 3], &mut depth[..w * h]);
+            sim::render::shade::shade(
+                &assets.renderer,
+                &cam,
+                &scratch,
+                &mut rgb[..w * h * 3],
+                &mut depth[..w * h],
+            );
             t_shade += t1.elapsed().as_secs_f64();
             t_raster += (t1 - t0).as_secs_f64();
             cover += scratch.setups.len();

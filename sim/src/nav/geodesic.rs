@@ -224,7 +224,10 @@ impl GeodesicField {
     /// around `q`, of that cell's vertex (when in sight of `q`) or the cell centre itself.
     fn best_vertex(&self, q: Vec2) -> Option<(f32, u32)> {
         self.source?;
-        if !q.is_finite() {
+        // Outside the grid (with a cell of margin) nothing is reachable; this also keeps the cell
+        // arithmetic below far from integer overflow for absurd inputs.
+        let (nx, nz) = (self.mask.nx as f32, self.mask.nz as f32);
+        if !q.is_finite() || q.x < -1.0 || q.y < -1.0 || q.x > nx + 1.0 || q.y > nz + 1.0 {
             return None;
         }
         let (i0, j0) = (q.x.floor() as i64, q.y.floor() as i64);

@@ -90,9 +90,13 @@ impl NavGrid {
             let z = origin_z + iz as f32 * cell_m;
             for (ix, h) in row.iter_mut().enumerate() {
                 let x = origin_x + ix as f32 * cell_m;
-                if let Some((t, n)) = world.raycast_normal(Vec3::new(x, top, z), -Vec3::Y, reach) {
+                // The floor must face up by its winding (as Recast's walkable test has it): a
+                // floor met from inside a closed box (a wardrobe) faces down and is not standable.
+                if let Some((t, n)) =
+                    world.raycast_winding_normal(Vec3::new(x, top, z), -Vec3::Y, reach)
+                {
                     let y = top - t;
-                    if n.y.abs() > 0.9
+                    if n.y > 0.9
                         && (y - floor_y).abs() <= body.clearance_m
                         && world.is_free(Vec3::new(x, y, z))
                     {

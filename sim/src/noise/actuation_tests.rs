@@ -128,7 +128,7 @@ fn truncation_bounds_hold_and_the_no_reversal_bound_bites_for_movebase() {
     let min = fwd.iter().cloned().fold(f64::INFINITY, f64::min);
     // mean - 3 std = 0.074 - 0.414 lies below -0.2375, so the -0.95 * 0.25 bound is what is hit.
     assert!(
-        min >= -0.95 * 0.25 - 1e-6 && min < -0.22,
+        (-0.95 * 0.25 - 1e-6..-0.22).contains(&min),
         "min forward noise {min}"
     );
     let yaw = &noise_draws(&noise, Action::MoveForward, 20_000, 4)[2];

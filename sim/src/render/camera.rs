@@ -19,7 +19,13 @@ pub struct CameraSpec {
 
 impl CameraSpec {
     pub fn new(width: usize, height: usize) -> Self {
-        Self { width, height, hfov_deg: 70.0, height_m: 0.88, pitch_rad: 0.0 }
+        Self {
+            width,
+            height,
+            hfov_deg: 70.0,
+            height_m: 0.88,
+            pitch_rad: 0.0,
+        }
     }
 
     pub fn intrinsics(&self) -> Intrinsics {
@@ -49,7 +55,12 @@ impl Intrinsics {
     /// Square pixels; the principal point at the image centre.
     pub fn from_hfov(width: usize, height: usize, hfov_deg: f32) -> Self {
         let fx = 0.5 * width as f32 / (0.5 * hfov_deg.to_radians()).tan();
-        Self { fx, fy: fx, cx: 0.5 * width as f32, cy: 0.5 * height as f32 }
+        Self {
+            fx,
+            fy: fx,
+            cx: 0.5 * width as f32,
+            cy: 0.5 * height as f32,
+        }
     }
 
     /// Camera-frame direction through pixel coordinates (u, v) with unit depth (z = -1).

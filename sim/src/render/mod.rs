@@ -47,7 +47,12 @@ pub struct RenderOptions {
 
 impl Default for RenderOptions {
     fn default() -> Self {
-        Self { ambient: 0.55, diffuse: 0.45, light_dir: Vec3::new(0.35, 1.0, 0.55), cull_backfaces: true }
+        Self {
+            ambient: 0.55,
+            diffuse: 0.45,
+            light_dir: Vec3::new(0.35, 1.0, 0.55),
+            cull_backfaces: true,
+        }
     }
 }
 
@@ -60,14 +65,23 @@ fn split_spatially(m: &crate::scene::Mesh, cell_m: f32) -> Vec<crate::scene::Mes
     use std::collections::BTreeMap;
     let mut cells: BTreeMap<(i32, i32), Vec<[u32; 3]>> = BTreeMap::new();
     for t in &m.indices {
-        let c = (m.positions[t[0] as usize] + m.positions[t[1] as usize] + m.positions[t[2] as usize]) / 3.0;
-        cells.entry(((c.x / cell_m).floor() as i32, (c.z / cell_m).floor() as i32)).or_default().push(*t);
+        let c =
+            (m.positions[t[0] as usize] + m.positions[t[1] as usize] + m.positions[t[2] as usize])
+                / 3.0;
+        cells
+            .entry(((c.x / cell_m).floor() as i32, (c.z / cell_m).floor() as i32))
+            .or_default()
+            .push(*t);
     }
     cells
         .into_values()
         .map(|tris| {
             let mut remap = vec![u32::MAX; m.positions.len()];
-            let mut part = crate::scene::Mesh { name: m.name.clone(), material: m.material, ..Default::default() };
+            let mut part = crate::scene::Mesh {
+                name: m.name.clone(),
+                material: m.material,
+                ..Default::default()
+            };
             let has_uv = m.uvs.len() == m.positions.len();
             for t in tris {
                 let t = t.map(|i| {
@@ -110,7 +124,9 @@ impl Renderer {
         scene.validate()?;
         let mut textures: Vec<MipTexture> = scene.textures.iter().map(MipTexture::new).collect();
         let white = textures.len() as u32;
-        textures.push(MipTexture::new(&crate::scene::Texture::solid([255, 255, 255])));
+        textures.push(MipTexture::new(&crate::scene::Texture::solid([
+            255, 255, 255,
+        ])));
         let light = options.light_dir.normalize();
         let mut meshes = Vec::new();
         for m in scene.meshes.iter().filter(|m| !m.indices.is_empty()) {
@@ -124,14 +140,30 @@ impl Renderer {
                         let [a, b, c] = t.map(|i| part.positions[i as usize]);
                         let n = (b - a).cross(c - a).normalize_or_zero();
                         let light = options.ambient + options.diffuse * n.dot(light).abs();
-                        mat.base_color.map(|c| ((c * light).clamp(0.0, 1.0) * 256.0).round() as u16)
+                        mat.base_color
+                            .map(|c| ((c * light).clamp(0.0, 1.0) * 256.0).round() as u16)
                     })
                     .collect();
-                let uvs = if part.uvs.len() == part.positions.len() { part.uvs.iter().map(|u| [u.x, u.y]).collect() } else { vec![[0.0, 0.0]; part.positions.len()] };
-                meshes.push(RenderMesh { aabb: part.aabb(), positions: part.positions, uvs, indices: part.indices, tint, texture });
+                let uvs = if part.uvs.len() == part.positions.len() {
+                    part.uvs.iter().map(|u| [u.x, u.y]).collect()
+                } else {
+                    vec![[0.0, 0.0]; part.positions.len()]
+                };
+                meshes.push(RenderMesh {
+                    aabb: part.aabb(),
+                    positions: part.positions,
+                    uvs,
+                    indices: part.indices,
+                    tint,
+                    texture,
+                });
             }
         }
-        Ok(Self { meshes, textures, options })
+        Ok(Self {
+            meshes,
+            textures,
+            options,
+        })
     }
 
     pub fn triangle_count(&self) -> usize {
@@ -139,7 +171,14 @@ impl Renderer {
     }
 
     /// Renders one frame into `frame` (resized as needed), reusing `scratch` between calls.
-    pub fn render_into(&self, cam: &CameraSpec, pose: &CameraPose, scratch: &mut raster::Scratch, rgb: &mut [u8], depth_m: &mut [f32]) {
+    pub fn render_into(
+        &self,
+        cam: &CameraSpec,
+        pose: &CameraPose,
+        scratch: &mut raster::Scratch,
+        rgb: &mut [u8],
+        depth_m: &mut [f32],
+    ) {
         let (w, h) = (cam.width, cam.height);
         assert_eq!(rgb.len(), w * h * 3, "rgb buffer size");
         assert_eq!(depth_m.len(), w * h, "depth buffer size");
@@ -150,7 +189,12 @@ impl Renderer {
     /// Renders one frame.
     pub fn render(&self, cam: &CameraSpec, pose: &CameraPose) -> RgbdFrame {
         let (w, h) = (cam.width, cam.height);
-        let mut f = RgbdFrame { width: w, height: h, rgb: vec![0; w * h * 3], depth_m: vec![0.0; w * h] };
+        let mut f = RgbdFrame {
+            width: w,
+            height: h,
+            rgb: vec![0; w * h * 3],
+            depth_m: vec![0.0; w * h],
+        };
         let mut scratch = raster::Scratch::default();
         self.render_into(cam, pose, &mut scratch, &mut f.rgb, &mut f.depth_m);
         f
@@ -158,14 +202,26 @@ impl Renderer {
 
     /// Renders one frame per pose in parallel into contiguous buffers: `rgb` holds
     /// `poses.len() * h * w * 3` bytes and `depth_m` `poses.len() * h * w` values, frame after frame.
-    pub fn render_batch(&self, cam: &CameraSpec, poses: &[CameraPose], rgb: &mut [u8], depth_m: &mut [f32]) {
+    pub fn render_batch(
+        &self,
+        cam: &CameraSpec,
+        poses: &[CameraPose],
+        rgb: &mut [u8],
+        depth_m: &mut [f32],
+    ) {
         let (w, h) = (cam.width, cam.height);
         assert_eq!(rgb.len(), poses.len() * w * h * 3, "rgb batch buffer size");
-        assert_eq!(depth_m.len(), poses.len() * w * h, "depth batch buffer size");
+        assert_eq!(
+            depth_m.len(),
+            poses.len() * w * h,
+            "depth batch buffer size"
+        );
         rgb.par_chunks_mut(w * h * 3)
             .zip(depth_m.par_chunks_mut(w * h))
             .zip(poses.par_iter())
-            .for_each(|((rgb, depth), pose)| raster::with_scratch(|scratch| self.render_into(cam, pose, scratch, rgb, depth)));
+            .for_each(|((rgb, depth), pose)| {
+                raster::with_scratch(|scratch| self.render_into(cam, pose, scratch, rgb, depth))
+            });
     }
 }
 

@@ -86,7 +86,11 @@ pub fn rasterize(r: &Renderer, cam: &CameraSpec, pose: &CameraPose, scratch: &mu
     for mesh in &r.meshes {
         let (lo, hi) = (mesh.aabb.min, mesh.aabb.max);
         let corners = [0, 1, 2, 3, 4, 5, 6, 7].map(|i| {
-            let p = Vec3::new(if i & 1 == 0 { lo.x } else { hi.x }, if i & 2 == 0 { lo.y } else { hi.y }, if i & 4 == 0 { lo.z } else { hi.z });
+            let p = Vec3::new(
+                if i & 1 == 0 { lo.x } else { hi.x },
+                if i & 2 == 0 { lo.y } else { hi.y },
+                if i & 4 == 0 { lo.z } else { hi.z },
+            );
             rot * (p - pose.position)
         });
         if box_outside(&corners, &k, w as f32, h as f32) {
@@ -109,7 +113,7 @@ fn draw_mesh(mesh: &RenderMesh, verts: &[Vec3], k: &Intrinsics, cull: bool, s: &
         let [a, b, c] = p.map(|v| v.as_dvec3());
         let n = (b - a).cross(c - a);
         let plane_d = n.dot(a); // the plane is n . X = plane_d
-        // The optical centre sees the front face when it lies on the side n points to.
+                                // The optical centre sees the front face when it lies on the side n points to.
         if plane_d.abs() < 1e-12 * n.length().max(1e-30) || (cull && plane_d >= 0.0) {
             continue;
         }
@@ -151,7 +155,9 @@ fn draw_mesh(mesh: &RenderMesh, verts: &[Vec3], k: &Intrinsics, cull: bool, s: &
         let mut drawn = false;
         for j in j0..=j1 as usize {
             let py = j as f32 + 0.5;
-            let Some((xl, xr)) = edges.span(py) else { continue };
+            let Some((xl, xr)) = edges.span(py) else {
+                continue;
+            };
             let i0 = ((xl - 0.5).ceil().max(0.0)) as usize;
             let i1 = (xr - 0.5).floor().min(w - 1.0);
             if i1 < i0 as f32 {
@@ -161,7 +167,15 @@ fn draw_mesh(mesh: &RenderMesh, verts: &[Vec3], k: &Intrinsics, cull: bool, s: &
             let rowc = inv[1] * (py - k.cy) + inv[2];
             let n = i1 as usize + 1 - i0;
             let x0 = i0 as f32 + 0.5 - k.cx;
-            drawn |= depth_test_span(&mut s.inv_depth[row + i0..], &mut s.tri[row + i0..], n, x0, inv[0], rowc, id);
+            drawn |= depth_test_span(
+                &mut s.inv_depth[row + i0..],
+                &mut s.tri[row + i0..],
+                n,
+                x0,
+                inv[0],
+                rowc,
+                id,
+            );
         }
         if !drawn {
             s.setups.pop();
@@ -173,7 +187,15 @@ fn draw_mesh(mesh: &RenderMesh, verts: &[Vec3], k: &Intrinsics, cull: bool, s: &
 /// buffer, store it and `id`. Returns whether any pixel passed. The buffers must extend [`LANES`]
 /// entries past the span (the scratch buffers carry that padding); lanes past `n` are masked off.
 #[inline(always)]
-fn depth_test_span(z: &mut [f32], t: &mut [u32], n: usize, x0: f32, a: f32, c: f32, id: u32) -> bool {
+fn depth_test_span(
+    z: &mut [f32],
+    t: &mut [u32],
+    n: usize,
+    x0: f32,
+    a: f32,
+    c: f32,
+    id: u32,
+) -> bool {
     assert!(z.len() >= n.div_ceil(LANES) * LANES && t.len() >= n.div_ceil(LANES) * LANES);
     #[cfg(target_feature = "avx2")]
     // SAFETY: AVX2 is enabled at compile time; every 8-lane load and store stays inside `z` and
@@ -182,7 +204,11 @@ fn depth_test_span(z: &mut [f32], t: &mut [u32], n: usize, x0: f32, a: f32, c: f
         use std::arch::x86_64::*;
         let lane = _mm256_setr_ps(0.0, 1.0, 2.0, 3.0, 4.0, 5.0, 6.0, 7.0);
         let lane_i = _mm256_setr_epi32(0, 1, 2, 3, 4, 5, 6, 7);
-        let (va, vc, vid) = (_mm256_set1_ps(a), _mm256_set1_ps(c), _mm256_set1_epi32(id as i32));
+        let (va, vc, vid) = (
+            _mm256_set1_ps(a),
+            _mm256_set1_ps(c),
+            _mm256_set1_epi32(id as i32),
+        );
         let mut any = _mm256_setzero_si256();
         for k in (0..n).step_by(LANES) {
             let x = _mm256_add_ps(_mm256_set1_ps(x0 + k as f32), lane);
@@ -191,7 +217,10 @@ fn depth_test_span(z: &mut [f32], t: &mut [u32], n: usize, x0: f32, a: f32, c: f
             let tp = t.as_mut_ptr().add(k) as *mut __m256i;
             let old = _mm256_loadu_ps(zp);
             let inside = _mm256_cmpgt_epi32(_mm256_set1_epi32((n - k) as i32), lane_i);
-            let closer = _mm256_and_si256(_mm256_castps_si256(_mm256_cmp_ps::<_CMP_GT_OQ>(q, old)), inside);
+            let closer = _mm256_and_si256(
+                _mm256_castps_si256(_mm256_cmp_ps::<_CMP_GT_OQ>(q, old)),
+                inside,
+            );
             _mm256_storeu_ps(zp, _mm256_blendv_ps(old, q, _mm256_castsi256_ps(closer)));
             _mm256_storeu_si256(tp, _mm256_blendv_epi8(_mm256_loadu_si256(tp), vid, closer));
             any = _mm256_or_si256(any, closer);
@@ -260,13 +289,24 @@ impl Edges {
 }
 
 /// Attribute planes of one triangle (see the module comment).
-fn setup(mesh: &RenderMesh, ti: usize, p: [DVec3; 3], n: DVec3, plane_d: f64, k: &Intrinsics) -> TriSetup {
+fn setup(
+    mesh: &RenderMesh,
+    ti: usize,
+    p: [DVec3; 3],
+    n: DVec3,
+    plane_d: f64,
+    k: &Intrinsics,
+) -> TriSetup {
     let (fx, fy) = (k.fx as f64, k.fy as f64);
     // Ray through centred pixel coords (x, y): r = (x/fx, -y/fy, -1); on the plane d = plane_d / (n.r).
     let ray_plane = |g: DVec3| [g.x / fx, -g.y / fy, -g.z];
     let inv = ray_plane(n / plane_d);
     let [ia, ib, ic] = mesh.indices[ti];
-    let uv = [mesh.uvs[ia as usize], mesh.uvs[ib as usize], mesh.uvs[ic as usize]];
+    let uv = [
+        mesh.uvs[ia as usize],
+        mesh.uvs[ib as usize],
+        mesh.uvs[ic as usize],
+    ];
     let (e1, e2) = (p[1] - p[0], p[2] - p[0]);
     let nn = n.length_squared();
     // u(X) = g . X + g0 on the plane: g is built from the dual basis of (e1, e2) within the plane.
@@ -276,7 +316,18 @@ fn setup(mesh: &RenderMesh, ti: usize, p: [DVec3; 3], n: DVec3, plane_d: f64, k:
         let g0 = a0 - g.dot(p[0]);
         // u/d = g . r + g0 / d
         let gr = ray_plane(g);
-        [gr[0] + g0 * inv[0], gr[1] + g0 * inv[1], gr[2] + g0 * inv[2]].map(|v| v as f32)
+        [
+            gr[0] + g0 * inv[0],
+            gr[1] + g0 * inv[1],
+            gr[2] + g0 * inv[2],
+        ]
+        .map(|v| v as f32)
     };
-    TriSetup { inv_depth: inv.map(|v| v as f32), u_over_d: attr(0), v_over_d: attr(1), tint: mesh.tint[ti], texture: mesh.texture }
+    TriSetup {
+        inv_depth: inv.map(|v| v as f32),
+        u_over_d: attr(0),
+        v_over_d: attr(1),
+        tint: mesh.tint[ti],
+        texture: mesh.texture,
+    }
 }

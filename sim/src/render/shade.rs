@@ -7,13 +7,11 @@
 
 use super::camera::CameraSpec;
 use super::raster::{Scratch, TriSetup, LANES, NO_TRIANGLE};
-use super::texture::{MipTexture, TexelAddress};
+use super::texture::{wrap_unit, MipTexture, TexelAddress};
 use super::{Renderer, MAX_DEPTH_M, MIN_DEPTH_M};
 
 /// Pixels handled per vectorised step.
 const BLOCK: usize = 64;
-/// The largest f32 below 1.
-const WRAP_MAX: f32 = 1.0 - f32::EPSILON / 2.0;
 
 /// Per-block working arrays.
 struct Block {
@@ -26,7 +24,13 @@ struct Block {
 
 impl Default for Block {
     fn default() -> Self {
-        Self { idx: [[0; BLOCK]; 4], fx: [0; BLOCK], fy: [0; BLOCK], texel: [[0; BLOCK]; 4], out: [0; BLOCK] }
+        Self {
+            idx: [[0; BLOCK]; 4],
+            fx: [0; BLOCK],
+            fy: [0; BLOCK],
+            texel: [[0; BLOCK]; 4],
+            out: [0; BLOCK],
+        }
     }
 }
 
@@ -56,7 +60,15 @@ pub fn shade(r: &Renderer, cam: &CameraSpec, s: &Scratch, rgb: &mut [u8], depth_
             let mut c = i;
             while c < end {
                 let n = (end - c).min(BLOCK);
-                addresses(st, tex, c as f32 + 0.5 - k.cx, y, &inv_depth[c..c + n], &mut depth[c..c + n], &mut b);
+                addresses(
+                    st,
+                    tex,
+                    c as f32 + 0.5 - k.cx,
+                    y,
+                    &inv_depth[c..c + n],
+                    &mut depth[c..c + n],
+                    &mut b,
+                );
                 gather(&tex.texels, n, &mut b);
                 blend(st, n, &mut b);
                 // Each pixel is stored as 4 bytes; the 4th lands on the next pixel, which is
@@ -78,7 +90,15 @@ pub fn shade(r: &Renderer, cam: &CameraSpec, s: &Scratch, rgb: &mut [u8], depth_
 /// fixed arrays so that it compiles to SIMD even for short runs; lanes past `n` compute harmless
 /// values from a padded copy of the inverse depth and are never stored.
 #[inline(always)]
-fn addresses(st: &TriSetup, tex: &MipTexture, x0: f32, y: f32, inv_depth: &[f32], depth: &mut [f32], b: &mut Block) {
+fn addresses(
+    st: &TriSetup,
+    tex: &MipTexture,
+    x0: f32,
+    y: f32,
+    inv_depth: &[f32],
+    depth: &mut [f32],
+    b: &mut Block,
+) {
     let (ua, va, ia) = (st.u_over_d, st.v_over_d, st.inv_depth);
     let (u_row, v_row) = (ua[1] * y + ua[2], va[1] * y + va[2]);
     let side0 = (1u32 << tex.log2_size) as f32;
@@ -101,7 +121,11 @@ fn addresses(st: &TriSetup, tex: &MipTexture, x0: f32, y: f32, inv_depth: &[f32]
         for l in 0..LANES {
             let x = x0 + (c * LANES + l) as i32 as f32;
             let d = 1.0 / inv[l];
-            dep[l] = if (MIN_DEPTH_M..=MAX_DEPTH_M).contains(&d) { d } else { 0.0 };
+            dep[l] = if (MIN_DEPTH_M..=MAX_DEPTH_M).contains(&d) {
+                d
+            } else {
+                0.0
+            };
             let u = (ua[0] * x + u_row) * d;
             let v = (va[0] * x + v_row) * d;
             // Screen-space derivatives of (u, v) in level-0 texels: d(U/W)/dx = (U_x - u W_x) / W.
@@ -113,9 +137,7 @@ fn addresses(st: &TriSetup, tex: &MipTexture, x0: f32, y: f32, inv_depth: &[f32]
             // Nearest mip level: round(log2(rho)) = (floor(log2 rho^2) + 1) / 2 from the float exponent.
             let e = ((rho2.to_bits() >> 23) & 0xff) as i32 - 127;
             let level = ((e + 1) >> 1).clamp(0, max_level) as u32;
-            // max/min also turn a NaN (a degenerate triangle) into a valid coordinate.
-            let wrap = |t: f32| (t - t.floor()).max(0.0).min(WRAP_MAX);
-            let a = TexelAddress::new(log2_size, level, wrap(u), wrap(v));
+            let a = TexelAddress::new(log2_size, level, wrap_unit(u), wrap_unit(v));
             i0[l] = a.idx[0];
             i1[l] = a.idx[1];
             i2[l] = a.idx[2];
@@ -132,7 +154,9 @@ fn addresses(st: &TriSetup, tex: &MipTexture, x0: f32, y: f32, inv_depth: &[f32]
 fn gather(texels: &[u32], n: usize, b: &mut Block) {
     #[cfg(target_feature = "avx2")]
     {
-        use std::arch::x86_64::{__m256i, _mm256_i32gather_epi32, _mm256_loadu_si256, _mm256_storeu_si256};
+        use std::arch::x86_64::{
+            __m256i, _mm256_i32gather_epi32, _mm256_loadu_si256, _mm256_storeu_si256,
+        };
         for q in 0..4 {
             for m in (0..n.div_ceil(LANES) * LANES).step_by(LANES) {
                 // SAFETY: AVX2 is enabled at compile time; m + 8 <= BLOCK, so the loads and stores
@@ -170,11 +194,15 @@ fn blend(st: &TriSetup, n: usize, b: &mut Block) {
         let w256 = _mm256_set1_epi32(0x0100_0100);
         let tint_rb = _mm256_set1_epi32((tr | (tb << 16)) as i32);
         let tint_g = _mm256_set1_epi32(tg as i32);
-        let ld = |a: &[u32; BLOCK], m: usize| _mm256_loadu_si256(a.as_ptr().add(m) as *const __m256i);
+        let ld =
+            |a: &[u32; BLOCK], m: usize| _mm256_loadu_si256(a.as_ptr().add(m) as *const __m256i);
         // (p (256 - f) + q f + 128) >> 8 per 16-bit lane; every product and sum stays below 2^16.
         let lerp = |p: __m256i, q: __m256i, f: __m256i| {
             let nf = _mm256_sub_epi16(w256, f);
-            _mm256_srli_epi16::<8>(_mm256_add_epi16(_mm256_add_epi16(_mm256_mullo_epi16(p, nf), _mm256_mullo_epi16(q, f)), round))
+            _mm256_srli_epi16::<8>(_mm256_add_epi16(
+                _mm256_add_epi16(_mm256_mullo_epi16(p, nf), _mm256_mullo_epi16(q, f)),
+                round,
+            ))
         };
         for m in (0..n.div_ceil(LANES) * LANES).step_by(LANES) {
             let t = [0, 1, 2, 3].map(|q| ld(&b.texel[q], m));
@@ -183,17 +211,28 @@ fn blend(st: &TriSetup, n: usize, b: &mut Block) {
             let (fx, fy) = (spread(ld(&b.fx, m)), spread(ld(&b.fy, m)));
             let rb = |x: __m256i| _mm256_and_si256(x, m8);
             let g = |x: __m256i| _mm256_and_si256(_mm256_srli_epi32::<8>(x), m8);
-            let c_rb = lerp(lerp(rb(t[0]), rb(t[1]), fx), lerp(rb(t[2]), rb(t[3]), fx), fy);
+            let c_rb = lerp(
+                lerp(rb(t[0]), rb(t[1]), fx),
+                lerp(rb(t[2]), rb(t[3]), fx),
+                fy,
+            );
             let c_g = lerp(lerp(g(t[0]), g(t[1]), fx), lerp(g(t[2]), g(t[3]), fx), fy);
             // Tint: per-channel 8.8 multipliers <= 256 keep each result <= 255.
             let o_rb = _mm256_srli_epi16::<8>(_mm256_mullo_epi16(c_rb, tint_rb));
             let o_g = _mm256_srli_epi16::<8>(_mm256_mullo_epi16(c_g, tint_g));
-            _mm256_storeu_si256(b.out.as_mut_ptr().add(m) as *mut __m256i, _mm256_or_si256(o_rb, _mm256_slli_epi32::<8>(o_g)));
+            _mm256_storeu_si256(
+                b.out.as_mut_ptr().add(m) as *mut __m256i,
+                _mm256_or_si256(o_rb, _mm256_slli_epi32::<8>(o_g)),
+            );
         }
     }
     #[cfg(not(target_feature = "avx2"))]
     for m in 0..n {
-        let c = super::texture::bilinear([b.texel[0][m], b.texel[1][m], b.texel[2][m], b.texel[3][m]], b.fx[m], b.fy[m]);
+        let c = super::texture::bilinear(
+            [b.texel[0][m], b.texel[1][m], b.texel[2][m], b.texel[3][m]],
+            b.fx[m],
+            b.fy[m],
+        );
         let r = ((c & 0xff) * tr) >> 8;
         let g = (((c >> 8) & 0xff) * tg) >> 8;
         let bl = (((c >> 16) & 0xff) * tb) >> 8;

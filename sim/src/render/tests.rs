@@ -6,7 +6,12 @@ use crate::scene::{Material, Mesh, Texture};
 use glam::{Quat, Vec2};
 
 fn unlit() -> RenderOptions {
-    RenderOptions { ambient: 1.0, diffuse: 0.0, cull_backfaces: true, ..Default::default() }
+    RenderOptions {
+        ambient: 1.0,
+        diffuse: 0.0,
+        cull_backfaces: true,
+        ..Default::default()
+    }
 }
 
 fn one_mesh_scene(mesh: Mesh, texture: Option<Texture>) -> Scene {
@@ -14,7 +19,11 @@ fn one_mesh_scene(mesh: Mesh, texture: Option<Texture>) -> Scene {
     Scene {
         name: "test".into(),
         meshes: vec![mesh],
-        materials: vec![Material { name: "m".into(), base_color: [1.0; 3], texture: has.then_some(0) }],
+        materials: vec![Material {
+            name: "m".into(),
+            base_color: [1.0; 3],
+            texture: has.then_some(0),
+        }],
         textures: texture.into_iter().collect(),
     }
 }
@@ -24,24 +33,42 @@ fn quad(o: Vec3, a: Vec3, b: Vec3) -> Mesh {
     Mesh {
         name: "quad".into(),
         positions: vec![o, o + a, o + a + b, o + b],
-        uvs: vec![Vec2::new(0.0, 0.0), Vec2::new(1.0, 0.0), Vec2::new(1.0, 1.0), Vec2::new(0.0, 1.0)],
+        uvs: vec![
+            Vec2::new(0.0, 0.0),
+            Vec2::new(1.0, 0.0),
+            Vec2::new(1.0, 1.0),
+            Vec2::new(0.0, 1.0),
+        ],
         indices: vec![[0, 1, 2], [0, 2, 3]],
         material: 0,
     }
 }
 
 fn at_origin() -> CameraPose {
-    CameraPose { position: Vec3::ZERO, rotation: Quat::IDENTITY }
+    CameraPose {
+        position: Vec3::ZERO,
+        rotation: Quat::IDENTITY,
+    }
 }
 
 #[test]
 fn depth_of_fronto_parallel_plane_at_known_distance_is_exact() {
     // A wall at z = -2 facing the camera (+Z), much larger than the view.
-    let scene = one_mesh_scene(quad(Vec3::new(-10.0, -10.0, -2.0), Vec3::X * 20.0, Vec3::Y * 20.0), None);
+    let scene = one_mesh_scene(
+        quad(
+            Vec3::new(-10.0, -10.0, -2.0),
+            Vec3::X * 20.0,
+            Vec3::Y * 20.0,
+        ),
+        None,
+    );
     let r = Renderer::new(&scene, unlit()).unwrap();
     for (w, h) in [(64, 48), (33, 17), (341, 192)] {
         let f = r.render(&CameraSpec::new(w, h), &at_origin());
-        assert!(f.depth_m.iter().all(|d| (d - 2.0).abs() < 1e-5), "{w}x{h}: depth not 2 m everywhere");
+        assert!(
+            f.depth_m.iter().all(|d| (d - 2.0).abs() < 1e-5),
+            "{w}x{h}: depth not 2 m everywhere"
+        );
         assert!(f.rgb.iter().all(|&c| c == 255), "unlit white wall");
     }
 }
@@ -50,7 +77,14 @@ fn depth_of_fronto_parallel_plane_at_known_distance_is_exact() {
 fn floor_depth_follows_the_pinhole_model_row_by_row() {
     // Floor 0.88 m below the camera: the ray through centred pixel y (> 0, below centre) meets it
     // at z-depth d = 0.88 fy / y.
-    let scene = one_mesh_scene(quad(Vec3::new(-20.0, -0.88, 20.0), Vec3::X * 40.0, Vec3::Z * -40.0), None);
+    let scene = one_mesh_scene(
+        quad(
+            Vec3::new(-20.0, -0.88, 20.0),
+            Vec3::X * 40.0,
+            Vec3::Z * -40.0,
+        ),
+        None,
+    );
     let r = Renderer::new(&scene, unlit()).unwrap();
     let cam = CameraSpec::new(128, 96);
     let k = cam.intrinsics();
@@ -58,10 +92,17 @@ fn floor_depth_follows_the_pinhole_model_row_by_row() {
     for j in 0..cam.height {
         let y = j as f32 + 0.5 - k.cy;
         let expect = if y > 0.0 { 0.88 * k.fy / y } else { 0.0 };
-        let expect = if (MIN_DEPTH_M..=MAX_DEPTH_M).contains(&expect) { expect } else { 0.0 };
+        let expect = if (MIN_DEPTH_M..=MAX_DEPTH_M).contains(&expect) {
+            expect
+        } else {
+            0.0
+        };
         for i in 0..cam.width {
             let d = f.depth_m[j * cam.width + i];
-            assert!((d - expect).abs() <= 1e-5 * expect.max(1.0), "row {j} col {i}: {d} vs {expect}");
+            assert!(
+                (d - expect).abs() <= 1e-5 * expect.max(1.0),
+                "row {j} col {i}: {d} vs {expect}"
+            );
         }
     }
 }
@@ -86,7 +127,10 @@ fn box_silhouette_covers_exactly_the_projected_corners() {
             let outside = u < u0 || u > u1 || v < v0 || v > v1;
             let d = f.depth_m[j * cam.width + i];
             if inside {
-                assert!((d - 3.0).abs() < 1e-5, "pixel ({i},{j}) inside the square: depth {d}");
+                assert!(
+                    (d - 3.0).abs() < 1e-5,
+                    "pixel ({i},{j}) inside the square: depth {d}"
+                );
             } else if outside {
                 assert_eq!(d, 0.0, "pixel ({i},{j}) outside the square");
             }
@@ -101,11 +145,19 @@ fn slanted_checkerboard_is_textured_perspective_correctly() {
     let mut rgb = Vec::with_capacity((n * n * 3) as usize);
     for y in 0..n {
         for x in 0..n {
-            let c = if ((x / 32) + (y / 32)) % 2 == 0 { 255 } else { 0 };
+            let c = if ((x / 32) + (y / 32)) % 2 == 0 {
+                255
+            } else {
+                0
+            };
             rgb.extend([c, c, c]);
         }
     }
-    let tex = Texture { width: n, height: n, rgb };
+    let tex = Texture {
+        width: n,
+        height: n,
+        rgb,
+    };
     let rot = Quat::from_rotation_y(60f32.to_radians());
     let (a, b) = (rot * Vec3::X * 4.0, Vec3::Y * 4.0);
     let o = Vec3::new(0.0, 0.0, -3.0) - 0.5 * (a + b);
@@ -121,7 +173,10 @@ fn slanted_checkerboard_is_textured_perspective_correctly() {
             let ray = k.ray(i as f32 + 0.5, j as f32 + 0.5);
             let t = normal.dot(o) / normal.dot(ray);
             let rel = ray * t - o;
-            let (u, v) = (rel.dot(a) / a.length_squared(), rel.dot(b) / b.length_squared());
+            let (u, v) = (
+                rel.dot(a) / a.length_squared(),
+                rel.dot(b) / b.length_squared(),
+            );
             if !(0.0..1.0).contains(&u) || !(0.0..1.0).contains(&v) {
                 continue;
             }
@@ -131,7 +186,7 @@ fn slanted_checkerboard_is_textured_perspective_correctly() {
                 continue;
             }
             // v runs up the quad here while texture rows run down: both flip together per square.
-            let white = ((su as u32) + (sv as u32)) % 2 == 0;
+            let white = ((su as u32) + (sv as u32)).is_multiple_of(2);
             let c = f.rgb[(j * cam.width + i) * 3];
             total += 1;
             if (c > 128) == white {
@@ -140,16 +195,25 @@ fn slanted_checkerboard_is_textured_perspective_correctly() {
         }
     }
     assert!(total > 3000, "the plane covers enough pixels ({total})");
-    assert!(agree as f32 >= 0.99 * total as f32, "{agree} of {total} pixels match the analytic checkerboard");
+    assert!(
+        agree as f32 >= 0.99 * total as f32,
+        "{agree} of {total} pixels match the analytic checkerboard"
+    );
 }
 
 #[test]
 fn batch_rendering_equals_frame_by_frame_rendering() {
-    let scene = one_mesh_scene(quad(Vec3::new(-2.0, -1.0, -3.0), Vec3::X * 4.0, Vec3::Y * 2.0), None);
+    let scene = one_mesh_scene(
+        quad(Vec3::new(-2.0, -1.0, -3.0), Vec3::X * 4.0, Vec3::Y * 2.0),
+        None,
+    );
     let r = Renderer::new(&scene, RenderOptions::default()).unwrap();
     let cam = CameraSpec::new(40, 30);
     let poses: Vec<CameraPose> = (0..5)
-        .map(|i| CameraPose { position: Vec3::new(0.1 * i as f32, 0.0, 0.0), rotation: Quat::from_rotation_y(0.05 * i as f32) })
+        .map(|i| CameraPose {
+            position: Vec3::new(0.1 * i as f32, 0.0, 0.0),
+            rotation: Quat::from_rotation_y(0.05 * i as f32),
+        })
         .collect();
     let mut rgb = vec![0; 5 * 40 * 30 * 3];
     let mut depth = vec![0.0; 5 * 40 * 30];

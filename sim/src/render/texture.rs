@@ -29,7 +29,11 @@ fn pack(r: u32, g: u32, b: u32) -> u32 {
 fn resample_pow2(t: &Texture, n: usize) -> Vec<u32> {
     let (w, h) = (t.width as usize, t.height as usize);
     if w == n && h == n {
-        return t.rgb.chunks_exact(3).map(|p| pack(p[0] as u32, p[1] as u32, p[2] as u32)).collect();
+        return t
+            .rgb
+            .chunks_exact(3)
+            .map(|p| pack(p[0] as u32, p[1] as u32, p[2] as u32))
+            .collect();
     }
     let mut out = Vec::with_capacity(n * n);
     for j in 0..n {
@@ -58,7 +62,9 @@ fn resample_pow2(t: &Texture, n: usize) -> Vec<u32> {
 
 impl MipTexture {
     pub fn new(t: &Texture) -> Self {
-        let n = (t.width.max(t.height) as usize).next_power_of_two().min(2048);
+        let n = (t.width.max(t.height) as usize)
+            .next_power_of_two()
+            .min(2048);
         let log2_size = n.trailing_zeros();
         let mut texels = vec![0u32; 2 * n * n];
         let base = resample_pow2(t, n);
@@ -70,7 +76,12 @@ impl MipTexture {
             for j in 0..side {
                 for i in 0..side {
                     let mut acc = [0u32; 3];
-                    for (x, y) in [(2 * i, 2 * j), (2 * i + 1, 2 * j), (2 * i, 2 * j + 1), (2 * i + 1, 2 * j + 1)] {
+                    for (x, y) in [
+                        (2 * i, 2 * j),
+                        (2 * i + 1, 2 * j),
+                        (2 * i, 2 * j + 1),
+                        (2 * i + 1, 2 * j + 1),
+                    ] {
                         let p = prev[y * pn + x];
                         for (c, a) in acc.iter_mut().enumerate() {
                             *a += (p >> (8 * c)) & 0xff;
@@ -83,18 +94,34 @@ impl MipTexture {
             texels[o..o + side * side].copy_from_slice(&next);
             prev = next;
         }
-        Self { log2_size, levels: log2_size + 1, texels }
+        Self {
+            log2_size,
+            levels: log2_size + 1,
+            texels,
+        }
     }
 
     /// Bilinear sample at (u, v) (texture repeats) from mip `level` (clamped), as `[r, g, b]` in
     /// 0..=255. The reference for the shading pass's SIMD version of the same arithmetic.
     pub fn sample(&self, u: f32, v: f32, level: u32) -> [u32; 3] {
-        let wrap = |x: f32| (x - x.floor()).max(0.0).min(1.0 - f32::EPSILON / 2.0);
-        let a = TexelAddress::new(self.log2_size, level.min(self.levels - 1), wrap(u), wrap(v));
+        let a = TexelAddress::new(
+            self.log2_size,
+            level.min(self.levels - 1),
+            wrap_unit(u),
+            wrap_unit(v),
+        );
         let t = a.idx.map(|i| self.texels[i as usize]);
         let c = bilinear(t, a.fx, a.fy);
         [c & 0xff, (c >> 8) & 0xff, (c >> 16) & 0xff]
     }
+}
+
+/// Wraps a texture coordinate into [0, 1) for repeat addressing. A NaN (from a degenerate
+/// triangle) becomes 0, which `clamp` would not do.
+#[inline(always)]
+#[allow(clippy::manual_clamp)]
+pub fn wrap_unit(x: f32) -> f32 {
+    (x - x.floor()).max(0.0).min(1.0 - f32::EPSILON / 2.0)
 }
 
 /// The four texel indices and the 8-bit blend weights of one bilinear fetch.
@@ -113,16 +140,33 @@ impl TexelAddress {
         let s = log2_size - level;
         // 2^s as a float, from its exponent bits.
         let side = f32::from_bits((127 + s) << 23);
-        debug_assert!((0.0..1.0).contains(&u) && (0.0..1.0).contains(&v), "unwrapped uv ({u}, {v})");
+        debug_assert!(
+            (0.0..1.0).contains(&u) && (0.0..1.0).contains(&v),
+            "unwrapped uv ({u}, {v})"
+        );
         // SAFETY: u, v in [0, 1) and side <= 2^11 keep both values inside (-2^8, 2^19): no
         // overflow, so the plain conversion (SIMD-friendly, unlike `as`) is exact.
-        let (x, y): (i32, i32) = unsafe { (((u * side - 0.5) * 256.0).to_int_unchecked(), ((v * side - 0.5) * 256.0).to_int_unchecked()) };
+        let (x, y): (i32, i32) = unsafe {
+            (
+                ((u * side - 0.5) * 256.0).to_int_unchecked(),
+                ((v * side - 0.5) * 256.0).to_int_unchecked(),
+            )
+        };
         let mask = (1i32 << s) - 1;
         let (x0, y0) = ((x >> 8) & mask, (y >> 8) & mask);
         let (x1, y1) = ((x0 + 1) & mask, (y0 + 1) & mask);
         let off = level_offset(log2_size, level);
         let (r0, r1) = (off + ((y0 as u32) << s), off + ((y1 as u32) << s));
-        Self { idx: [r0 + x0 as u32, r0 + x1 as u32, r1 + x0 as u32, r1 + x1 as u32], fx: (x & 0xff) as u32, fy: (y & 0xff) as u32 }
+        Self {
+            idx: [
+                r0 + x0 as u32,
+                r0 + x1 as u32,
+                r1 + x0 as u32,
+                r1 + x1 as u32,
+            ],
+            fx: (x & 0xff) as u32,
+            fy: (y & 0xff) as u32,
+        }
     }
 }
 
@@ -133,8 +177,16 @@ pub fn bilinear(t: [u32; 4], fx: u32, fy: u32) -> u32 {
     const M: u32 = 0x00ff_00ff;
     // + 128 per lane rounds to nearest (the sums stay below 2^16 per lane).
     let lerp = |p: u32, q: u32, f: u32| ((p * (256 - f) + q * f + 0x0080_0080) >> 8) & M;
-    let rb = lerp(lerp(t[0] & M, t[1] & M, fx), lerp(t[2] & M, t[3] & M, fx), fy);
-    let g = lerp(lerp((t[0] >> 8) & M, (t[1] >> 8) & M, fx), lerp((t[2] >> 8) & M, (t[3] >> 8) & M, fx), fy);
+    let rb = lerp(
+        lerp(t[0] & M, t[1] & M, fx),
+        lerp(t[2] & M, t[3] & M, fx),
+        fy,
+    );
+    let g = lerp(
+        lerp((t[0] >> 8) & M, (t[1] >> 8) & M, fx),
+        lerp((t[2] >> 8) & M, (t[3] >> 8) & M, fx),
+        fy,
+    );
     rb | (g << 8)
 }
 
@@ -145,26 +197,54 @@ mod tests {
     #[test]
     fn mip_levels_average_and_bilinear_matches_float_interpolation() {
         let n = 8u32;
-        let rgb: Vec<u8> = (0..n * n).flat_map(|i| [(i * 4) as u8, (255 - i * 3) as u8, ((i * 37) % 256) as u8]).collect();
-        let t = MipTexture::new(&Texture { width: n, height: n, rgb: rgb.clone() });
+        let rgb: Vec<u8> = (0..n * n)
+            .flat_map(|i| [(i * 4) as u8, (255 - i * 3) as u8, ((i * 37) % 256) as u8])
+            .collect();
+        let t = MipTexture::new(&Texture {
+            width: n,
+            height: n,
+            rgb: rgb.clone(),
+        });
         assert_eq!(t.levels, 4);
         // The 1x1 level is the (rounded) mean of the image.
         let top = t.texels[level_offset(3, 3) as usize];
-        let mean_r = (0..n * n).map(|i| rgb[(i * 3) as usize] as f32).sum::<f32>() / 64.0;
-        assert!(((top & 0xff) as f32 - mean_r).abs() <= 1.5, "{} vs {mean_r}", top & 0xff);
+        let mean_r = (0..n * n)
+            .map(|i| rgb[(i * 3) as usize] as f32)
+            .sum::<f32>()
+            / 64.0;
+        assert!(
+            ((top & 0xff) as f32 - mean_r).abs() <= 1.5,
+            "{} vs {mean_r}",
+            top & 0xff
+        );
         // Bilinear at level 0 against a float bilinear with wrap.
-        for (u, v) in [(0.1f32, 0.2f32), (0.53, 0.97), (0.999, 0.001), (0.0625, 0.0625)] {
+        for (u, v) in [
+            (0.1f32, 0.2f32),
+            (0.53, 0.97),
+            (0.999, 0.001),
+            (0.0625, 0.0625),
+        ] {
             let got = t.sample(u, v, 0);
             let (x, y) = (u * 8.0 - 0.5, v * 8.0 - 0.5);
             let (x0, y0) = (x.floor(), y.floor());
             let (fx, fy) = (x - x0, y - y0);
             for c in 0..3 {
                 let at = |i: f32, j: f32| {
-                    let (i, j) = ((i as i32).rem_euclid(8) as u32, (j as i32).rem_euclid(8) as u32);
+                    let (i, j) = (
+                        (i as i32).rem_euclid(8) as u32,
+                        (j as i32).rem_euclid(8) as u32,
+                    );
                     rgb[((j * n + i) * 3) as usize + c] as f32
                 };
-                let want = at(x0, y0) * (1.0 - fx) * (1.0 - fy) + at(x0 + 1.0, y0) * fx * (1.0 - fy) + at(x0, y0 + 1.0) * (1.0 - fx) * fy + at(x0 + 1.0, y0 + 1.0) * fx * fy;
-                assert!((got[c] as f32 - want).abs() <= 2.0, "uv ({u},{v}) channel {c}: {} vs {want}", got[c]);
+                let want = at(x0, y0) * (1.0 - fx) * (1.0 - fy)
+                    + at(x0 + 1.0, y0) * fx * (1.0 - fy)
+                    + at(x0, y0 + 1.0) * (1.0 - fx) * fy
+                    + at(x0 + 1.0, y0 + 1.0) * fx * fy;
+                assert!(
+                    (got[c] as f32 - want).abs() <= 2.0,
+                    "uv ({u},{v}) channel {c}: {} vs {want}",
+                    got[c]
+                );
             }
         }
     }

@@ -27,7 +27,9 @@ impl Split {
             "train" => Ok(Split::Train),
             "val" => Ok(Split::Val),
             "test" => Ok(Split::Test),
-            _ => Err(SimError::Invalid(format!("unknown split '{s}' (expected train, val or test)"))),
+            _ => Err(SimError::Invalid(format!(
+                "unknown split '{s}' (expected train, val or test)"
+            ))),
         }
     }
 
@@ -75,7 +77,10 @@ pub fn split_scene(split: Split, index: usize) -> Result<Scene, SimError> {
             split.scene_count()
         )));
     }
-    Ok(generate_apartment(scene_seed(split, index), &format!("{}/{index}", split.name())))
+    Ok(generate_apartment(
+        scene_seed(split, index),
+        &format!("{}/{index}", split.name()),
+    ))
 }
 
 /// What a room is used for; decides its floor, walls and furniture.
@@ -110,7 +115,10 @@ impl RoomRect {
 
     /// The free floor inside the walls, as (min, max) in (x, z).
     pub fn interior(&self, wall_thickness_m: f32) -> (Vec2, Vec2) {
-        (self.min + wall_thickness_m * 0.5, self.max - wall_thickness_m * 0.5)
+        (
+            self.min + wall_thickness_m * 0.5,
+            self.max - wall_thickness_m * 0.5,
+        )
     }
 }
 
@@ -184,7 +192,9 @@ pub fn generate_apartment(seed: u64, name: &str) -> Scene {
         })
         .collect();
     let mut b = SceneBuilder::default();
-    let mut mat = |name: &str, tex: usize, tint: [f32; 3]| b.material(name, tex, tint, TEXTURES[tex].0.repeat_m());
+    let mut mat = |name: &str, tex: usize, tint: [f32; 3]| {
+        b.material(name, tex, tint, TEXTURES[tex].0.repeat_m())
+    };
     let white = [1.0; 3];
     let (wood_floor, tile_floor, carpet, bath_tiles) = (
         mat("floor_wood", 0, white),
@@ -213,17 +223,40 @@ pub fn generate_apartment(seed: u64, name: &str) -> Scene {
     ]);
 
     let mut look = Rng::derive(seed, 0x100C);
-    let corridor_floor = if look.bernoulli(0.5) { wood_floor } else { tile_floor };
+    let corridor_floor = if look.bernoulli(0.5) {
+        wood_floor
+    } else {
+        tile_floor
+    };
     let living_wall = [paint_a, paint_a, plaster, brick][look.below(4)];
     for (i, room) in lay.rooms.iter().enumerate() {
         let (floor, wall) = match room.kind {
             RoomKind::Living => (wood_floor, living_wall),
-            RoomKind::Kitchen => (tile_floor, if look.bernoulli(0.6) { paint_b } else { plaster }),
-            RoomKind::Bedroom => {
-                (if look.bernoulli(0.5) { carpet } else { wood_floor }, [paint_a, paint_b, plaster][look.below(3)])
-            }
+            RoomKind::Kitchen => (
+                tile_floor,
+                if look.bernoulli(0.6) {
+                    paint_b
+                } else {
+                    plaster
+                },
+            ),
+            RoomKind::Bedroom => (
+                if look.bernoulli(0.5) {
+                    carpet
+                } else {
+                    wood_floor
+                },
+                [paint_a, paint_b, plaster][look.below(3)],
+            ),
             RoomKind::Bath => (bath_tiles, bath_tiles),
-            RoomKind::Corridor => (corridor_floor, if look.bernoulli(0.5) { living_wall } else { plaster }),
+            RoomKind::Corridor => (
+                corridor_floor,
+                if look.bernoulli(0.5) {
+                    living_wall
+                } else {
+                    plaster
+                },
+            ),
         };
         room_shell(&mut b, &lay, i, floor, wall, ceiling);
         let (keep_out, entries) = door_zones(&lay, i);
@@ -236,18 +269,38 @@ pub fn generate_apartment(seed: u64, name: &str) -> Scene {
             keep_out: &keep_out,
             entries: &entries,
         };
-        furnish(&mut b, &furniture, &plan, &mut Rng::derive(seed, 0xF0_0000 + i as u64));
+        furnish(
+            &mut b,
+            &furniture,
+            &plan,
+            &mut Rng::derive(seed, 0xF0_0000 + i as u64),
+        );
     }
     b.finish(name, textures)
 }
 
 /// Floor, ceiling and the four walls of room `i`, each wall a closed box occupying the room's half
 /// of the wall thickness, cut at the doors with a lintel above each opening.
-fn room_shell(b: &mut SceneBuilder, lay: &ApartmentLayout, i: usize, floor: usize, wall: usize, ceiling: usize) {
+fn room_shell(
+    b: &mut SceneBuilder,
+    lay: &ApartmentLayout,
+    i: usize,
+    floor: usize,
+    wall: usize,
+    ceiling: usize,
+) {
     let r = &lay.rooms[i];
     let (h, top) = (lay.wall_thickness_m * 0.5, lay.ceiling_height_m);
-    b.add_box(floor, Vec3::new(r.min.x, -FLOOR_DEPTH_M, r.min.y), Vec3::new(r.max.x, 0.0, r.max.y));
-    b.add_box(ceiling, Vec3::new(r.min.x, top, r.min.y), Vec3::new(r.max.x, top + FLOOR_DEPTH_M, r.max.y));
+    b.add_box(
+        floor,
+        Vec3::new(r.min.x, -FLOOR_DEPTH_M, r.min.y),
+        Vec3::new(r.max.x, 0.0, r.max.y),
+    );
+    b.add_box(
+        ceiling,
+        Vec3::new(r.min.x, top, r.min.y),
+        Vec3::new(r.max.x, top + FLOOR_DEPTH_M, r.max.y),
+    );
     // (wall runs along x, its centre line, its inward thickness range)
     let edges = [
         (true, r.min.y, r.min.y, r.min.y + h),
@@ -256,13 +309,21 @@ fn room_shell(b: &mut SceneBuilder, lay: &ApartmentLayout, i: usize, floor: usiz
         (false, r.max.x, r.max.x - h, r.max.x),
     ];
     for (along_x, line, t0, t1) in edges {
-        let (s0, s1) = if along_x { (r.min.x, r.max.x) } else { (r.min.y, r.max.y) };
+        let (s0, s1) = if along_x {
+            (r.min.x, r.max.x)
+        } else {
+            (r.min.y, r.max.y)
+        };
         let mut cuts: Vec<(f32, f32, f32)> = lay
             .doors
             .iter()
             .filter(|d| d.rooms.contains(&i) && (d.normal.z != 0.0) == along_x)
             .filter_map(|d| {
-                let (l, c) = if along_x { (d.center.z, d.center.x) } else { (d.center.x, d.center.z) };
+                let (l, c) = if along_x {
+                    (d.center.z, d.center.x)
+                } else {
+                    (d.center.x, d.center.z)
+                };
                 ((l - line).abs() < 1e-3 && c > s0 && c < s1).then_some((
                     c - d.width_m / 2.0,
                     c + d.width_m / 2.0,

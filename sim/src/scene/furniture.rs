@@ -54,20 +54,42 @@ impl SceneBuilder {
     /// Adds a material; `repeat_m` is the world size of one texture repeat.
     pub fn material(&mut self, name: &str, texture: usize, tint: [f32; 3], repeat_m: f32) -> usize {
         let id = self.materials.len();
-        self.materials.push(Material { name: name.into(), base_color: tint, texture: Some(texture) });
-        self.meshes.push(Mesh { name: name.into(), material: id, ..Default::default() });
+        self.materials.push(Material {
+            name: name.into(),
+            base_color: tint,
+            texture: Some(texture),
+        });
+        self.meshes.push(Mesh {
+            name: name.into(),
+            material: id,
+            ..Default::default()
+        });
         self.uv_per_m.push(1.0 / repeat_m);
         id
     }
 
     pub fn add_box(&mut self, material: usize, min: Vec3, max: Vec3) {
-        push_box(&mut self.meshes[material], min, max, self.uv_per_m[material]);
+        push_box(
+            &mut self.meshes[material],
+            min,
+            max,
+            self.uv_per_m[material],
+        );
     }
 
     /// The scene, without the meshes of materials nothing used.
     pub fn finish(self, name: &str, textures: Vec<Texture>) -> Scene {
-        let meshes = self.meshes.into_iter().filter(|m| !m.indices.is_empty()).collect();
-        Scene { name: name.into(), meshes, materials: self.materials, textures }
+        let meshes = self
+            .meshes
+            .into_iter()
+            .filter(|m| !m.indices.is_empty())
+            .collect();
+        Scene {
+            name: name.into(),
+            meshes,
+            materials: self.materials,
+            textures,
+        }
     }
 }
 
@@ -112,7 +134,11 @@ struct Piece {
 
 impl Piece {
     fn new(w: f32, d: f32) -> Self {
-        Self { w, d, boxes: Vec::new() }
+        Self {
+            w,
+            d,
+            boxes: Vec::new(),
+        }
     }
     fn add(&mut self, slot: Slot, min: [f32; 3], max: [f32; 3]) {
         self.boxes.push((slot, Vec3::from(min), Vec3::from(max)));
@@ -154,10 +180,20 @@ struct Planner<'a> {
 
 impl<'a> Planner<'a> {
     fn new(room: &'a RoomPlan<'a>) -> Self {
-        let mut p =
-            Self { room, placed: vec![], blocking: vec![], out: vec![], free_when_empty: 0, min_reachable: 0.0 };
+        let mut p = Self {
+            room,
+            placed: vec![],
+            blocking: vec![],
+            out: vec![],
+            free_when_empty: 0,
+            min_reachable: 0.0,
+        };
         p.free_when_empty = p.reachable(&[]).1;
-        p.min_reachable = if room.kind == RoomKind::Bath { 0.35 } else { 0.5 };
+        p.min_reachable = if room.kind == RoomKind::Bath {
+            0.35
+        } else {
+            0.5
+        };
         p
     }
 
@@ -166,12 +202,17 @@ impl<'a> Planner<'a> {
         let (lo, hi) = (self.room.min, self.room.max);
         let nx = ((hi.x - lo.x) / GRID_M).floor().max(0.0) as usize;
         let nz = ((hi.y - lo.y) / GRID_M).floor().max(0.0) as usize;
-        let centre = |i: usize, j: usize| lo + Vec2::new((i as f32 + 0.5) * GRID_M, (j as f32 + 0.5) * GRID_M);
+        let centre = |i: usize, j: usize| {
+            lo + Vec2::new((i as f32 + 0.5) * GRID_M, (j as f32 + 0.5) * GRID_M)
+        };
         let free: Vec<bool> = (0..nx * nz)
             .map(|k| {
                 let p = centre(k % nx, k / nx);
                 let inside = p.cmpge(lo + AGENT_R_M).all() && p.cmple(hi - AGENT_R_M).all();
-                inside && blocking.iter().all(|(a, b)| p.clamp(*a, *b).distance(p) >= AGENT_R_M)
+                inside
+                    && blocking
+                        .iter()
+                        .all(|(a, b)| p.clamp(*a, *b).distance(p) >= AGENT_R_M)
             })
             .collect();
         let cell_of = |p: Vec2| {
@@ -205,12 +246,22 @@ impl<'a> Planner<'a> {
                 stack.push(k + nx)
             }
         }
-        let all = self.room.entries.iter().all(|e| seen.get(cell_of(*e)).copied().unwrap_or(false));
+        let all = self
+            .room
+            .entries
+            .iter()
+            .all(|e| seen.get(cell_of(*e)).copied().unwrap_or(false));
         (all, count)
     }
 
     /// Tries `tries` random poses of freshly drawn pieces; keeps the first that fits.
-    fn place(&mut self, rng: &mut Rng, tries: usize, anchor: Anchor, make: impl Fn(&mut Rng) -> Piece) -> bool {
+    fn place(
+        &mut self,
+        rng: &mut Rng,
+        tries: usize,
+        anchor: Anchor,
+        make: impl Fn(&mut Rng) -> Piece,
+    ) -> bool {
         let (lo, hi) = (self.room.min, self.room.max);
         let size = hi - lo;
         for _ in 0..tries {
@@ -288,16 +339,25 @@ impl<'a> Planner<'a> {
         let (lo, hi) = (self.room.min - 1e-3, self.room.max + 1e-3);
         for (_, a, b) in world {
             let r = xz(&(*a, *b));
-            if r.0.cmplt(lo).any() || r.1.cmpgt(hi).any() || self.room.keep_out.iter().any(|k| overlap2(r, *k)) {
+            if r.0.cmplt(lo).any()
+                || r.1.cmpgt(hi).any()
+                || self.room.keep_out.iter().any(|k| overlap2(r, *k))
+            {
                 return false;
             }
-            let hit3 = |p: &(Vec3, Vec3)| overlap2(r, xz(p)) && a.y < p.1.y - 1e-4 && p.0.y < b.y - 1e-4;
+            let hit3 =
+                |p: &(Vec3, Vec3)| overlap2(r, xz(p)) && a.y < p.1.y - 1e-4 && p.0.y < b.y - 1e-4;
             if self.placed.iter().any(hit3) {
                 return false;
             }
         }
         let mut blocking = self.blocking.clone();
-        blocking.extend(world.iter().filter(|(_, a, _)| a.y < AGENT_TOP_M).map(|(_, a, b)| xz(&(*a, *b))));
+        blocking.extend(
+            world
+                .iter()
+                .filter(|(_, a, _)| a.y < AGENT_TOP_M)
+                .map(|(_, a, b)| xz(&(*a, *b))),
+        );
         let (all, count) = self.reachable(&blocking);
         all && count as f32 >= self.min_reachable * self.free_when_empty as f32
     }
@@ -366,7 +426,10 @@ pub fn furnish(b: &mut SceneBuilder, mats: &FurnitureMaterials, room: &RoomPlan,
     }
     if let Some(r) = rug {
         // Rugs are thinner than the agent's clearance, so they neither block nor get blocked.
-        let (w, d) = (r.w.min(room.max.x - room.min.x - 1.0), r.d.min(room.max.y - room.min.y - 1.0));
+        let (w, d) = (
+            r.w.min(room.max.x - room.min.x - 1.0),
+            r.d.min(room.max.y - room.min.y - 1.0),
+        );
         if w > 0.6 && d > 0.6 {
             let c = (room.min + room.max) * 0.5;
             b.add_box(

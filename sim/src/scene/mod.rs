@@ -21,7 +21,11 @@ pub struct Texture {
 impl Texture {
     /// A texture filled with one colour.
     pub fn solid(rgb: [u8; 3]) -> Self {
-        Self { width: 1, height: 1, rgb: rgb.to_vec() }
+        Self {
+            width: 1,
+            height: 1,
+            rgb: rgb.to_vec(),
+        }
     }
 }
 
@@ -56,14 +60,23 @@ pub struct Aabb {
 }
 
 impl Aabb {
-    pub const EMPTY: Aabb = Aabb { min: Vec3::splat(f32::INFINITY), max: Vec3::splat(f32::NEG_INFINITY) };
+    pub const EMPTY: Aabb = Aabb {
+        min: Vec3::splat(f32::INFINITY),
+        max: Vec3::splat(f32::NEG_INFINITY),
+    };
 
     pub fn from_points<'a>(points: impl IntoIterator<Item = &'a Vec3>) -> Self {
-        points.into_iter().fold(Self::EMPTY, |b, p| Aabb { min: b.min.min(*p), max: b.max.max(*p) })
+        points.into_iter().fold(Self::EMPTY, |b, p| Aabb {
+            min: b.min.min(*p),
+            max: b.max.max(*p),
+        })
     }
 
     pub fn union(&self, o: &Aabb) -> Aabb {
-        Aabb { min: self.min.min(o.min), max: self.max.max(o.max) }
+        Aabb {
+            min: self.min.min(o.min),
+            max: self.max.max(o.max),
+        }
     }
 
     pub fn is_empty(&self) -> bool {
@@ -84,7 +97,12 @@ impl Mesh {
             self.uvs.resize(base as usize, Vec2::ZERO);
             self.uvs.extend_from_slice(&other.uvs);
         }
-        self.indices.extend(other.indices.iter().map(|t| [t[0] + base, t[1] + base, t[2] + base]));
+        self.indices.extend(
+            other
+                .indices
+                .iter()
+                .map(|t| [t[0] + base, t[1] + base, t[2] + base]),
+        );
     }
 }
 
@@ -100,7 +118,9 @@ pub struct Scene {
 
 impl Scene {
     pub fn aabb(&self) -> Aabb {
-        self.meshes.iter().fold(Aabb::EMPTY, |b, m| b.union(&m.aabb()))
+        self.meshes
+            .iter()
+            .fold(Aabb::EMPTY, |b, m| b.union(&m.aabb()))
     }
 
     pub fn triangle_count(&self) -> usize {
@@ -110,28 +130,52 @@ impl Scene {
     /// Checks the invariants every consumer relies on: indices in range, finite positions, valid
     /// material and texture references, and at least one triangle.
     pub fn validate(&self) -> Result<(), crate::SimError> {
-        let bad = |msg: String| Err(crate::SimError::InvalidScene { scene: self.name.clone(), msg });
+        let bad = |msg: String| {
+            Err(crate::SimError::InvalidScene {
+                scene: self.name.clone(),
+                msg,
+            })
+        };
         if self.triangle_count() == 0 {
             return bad("the scene has no triangles".into());
         }
         for (ti, t) in self.textures.iter().enumerate() {
             if t.width == 0 || t.height == 0 || t.rgb.len() != (t.width * t.height * 3) as usize {
-                return bad(format!("texture {ti} has {}x{} pixels but {} bytes", t.width, t.height, t.rgb.len()));
+                return bad(format!(
+                    "texture {ti} has {}x{} pixels but {} bytes",
+                    t.width,
+                    t.height,
+                    t.rgb.len()
+                ));
             }
         }
         for m in &self.materials {
             if let Some(t) = m.texture {
                 if t >= self.textures.len() {
-                    return bad(format!("material '{}' refers to texture {t} of {}", m.name, self.textures.len()));
+                    return bad(format!(
+                        "material '{}' refers to texture {t} of {}",
+                        m.name,
+                        self.textures.len()
+                    ));
                 }
             }
         }
         for m in &self.meshes {
             if m.material >= self.materials.len() {
-                return bad(format!("mesh '{}' refers to material {} of {}", m.name, m.material, self.materials.len()));
+                return bad(format!(
+                    "mesh '{}' refers to material {} of {}",
+                    m.name,
+                    m.material,
+                    self.materials.len()
+                ));
             }
             if !m.uvs.is_empty() && m.uvs.len() != m.positions.len() {
-                return bad(format!("mesh '{}' has {} UVs for {} positions", m.name, m.uvs.len(), m.positions.len()));
+                return bad(format!(
+                    "mesh '{}' has {} UVs for {} positions",
+                    m.name,
+                    m.uvs.len(),
+                    m.positions.len()
+                ));
             }
             if let Some(p) = m.positions.iter().find(|p| !p.is_finite()) {
                 return bad(format!("mesh '{}' has a non-finite position {p}", m.name));
@@ -141,7 +185,10 @@ impl Scene {
             }
             let n = m.positions.len() as u32;
             if let Some(t) = m.indices.iter().find(|t| t.iter().any(|&i| i >= n)) {
-                return bad(format!("mesh '{}' has triangle {t:?} but only {n} vertices", m.name));
+                return bad(format!(
+                    "mesh '{}' has triangle {t:?} but only {n} vertices",
+                    m.name
+                ));
             }
         }
         Ok(())

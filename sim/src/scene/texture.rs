@@ -53,10 +53,19 @@ impl TextureKind {
     /// The base colours (linear 0-1) [`generate`] draws from.
     pub fn palette(self) -> &'static [[f32; 3]] {
         match self {
-            TextureKind::Wood => {
-                &[[0.70, 0.52, 0.33], [0.42, 0.28, 0.17], [0.66, 0.60, 0.50], [0.60, 0.35, 0.22], [0.55, 0.52, 0.48]]
-            }
-            TextureKind::Veneer => &[[0.72, 0.56, 0.38], [0.40, 0.27, 0.16], [0.78, 0.70, 0.56], [0.55, 0.33, 0.20]],
+            TextureKind::Wood => &[
+                [0.70, 0.52, 0.33],
+                [0.42, 0.28, 0.17],
+                [0.66, 0.60, 0.50],
+                [0.60, 0.35, 0.22],
+                [0.55, 0.52, 0.48],
+            ],
+            TextureKind::Veneer => &[
+                [0.72, 0.56, 0.38],
+                [0.40, 0.27, 0.16],
+                [0.78, 0.70, 0.56],
+                [0.55, 0.33, 0.20],
+            ],
             TextureKind::Tiles => &[
                 [0.90, 0.89, 0.86],
                 [0.58, 0.58, 0.56],
@@ -66,10 +75,19 @@ impl TextureKind {
                 [0.32, 0.33, 0.35],
             ],
             TextureKind::Plaster => &[[0.92, 0.91, 0.88], [0.88, 0.84, 0.76], [0.80, 0.80, 0.80]],
-            TextureKind::Brick => &[[0.62, 0.30, 0.22], [0.50, 0.32, 0.24], [0.78, 0.66, 0.46], [0.88, 0.87, 0.84]],
-            TextureKind::Carpet => {
-                &[[0.55, 0.55, 0.55], [0.72, 0.64, 0.52], [0.36, 0.42, 0.55], [0.40, 0.50, 0.38], [0.50, 0.22, 0.25]]
-            }
+            TextureKind::Brick => &[
+                [0.62, 0.30, 0.22],
+                [0.50, 0.32, 0.24],
+                [0.78, 0.66, 0.46],
+                [0.88, 0.87, 0.84],
+            ],
+            TextureKind::Carpet => &[
+                [0.55, 0.55, 0.55],
+                [0.72, 0.64, 0.52],
+                [0.36, 0.42, 0.55],
+                [0.40, 0.50, 0.38],
+                [0.50, 0.22, 0.25],
+            ],
             TextureKind::Fabric => &[
                 [0.50, 0.50, 0.52],
                 [0.22, 0.28, 0.45],
@@ -124,7 +142,13 @@ struct Lattice {
 impl Lattice {
     fn new(px: usize, py: usize, rng: &mut Rng) -> Self {
         let (px, py) = (px.max(1), py.max(1));
-        Self { px, py, values: (0..px * py).map(|_| rng.uniform() as f32 * 2.0 - 1.0).collect() }
+        Self {
+            px,
+            py,
+            values: (0..px * py)
+                .map(|_| rng.uniform() as f32 * 2.0 - 1.0)
+                .collect(),
+        }
     }
 
     /// Smoothly interpolated value in [-1, 1].
@@ -197,10 +221,17 @@ fn fill(size: usize, mut f: impl FnMut(f32, f32) -> [f32; 3]) -> Texture {
         let v = (y as f32 + 0.5) * inv;
         for x in 0..size {
             let c = f((x as f32 + 0.5) * inv, v);
-            rgb.extend(c.iter().map(|ch| (ch * 255.0).round().clamp(0.0, 255.0) as u8));
+            rgb.extend(
+                c.iter()
+                    .map(|ch| (ch * 255.0).round().clamp(0.0, 255.0) as u8),
+            );
         }
     }
-    Texture { width: size as u32, height: size as u32, rgb }
+    Texture {
+        width: size as u32,
+        height: size as u32,
+        rgb,
+    }
 }
 
 fn scale(c: [f32; 3], k: f32) -> [f32; 3] {
@@ -211,7 +242,10 @@ fn scale(c: [f32; 3], k: f32) -> [f32; 3] {
 /// that the texture edge falls mid-cell (seams stay inside the image, never at its border).
 fn cell(t: f32, cells: usize, shift: f32) -> (usize, f32) {
     let f = t * cells as f32 + 0.5 + shift;
-    ((f.floor() as i64).rem_euclid(cells as i64) as usize, f - f.floor())
+    (
+        (f.floor() as i64).rem_euclid(cells as i64) as usize,
+        f - f.floor(),
+    )
 }
 
 fn wood(size: usize, base: [f32; 3], rng: &mut Rng) -> Texture {
@@ -235,7 +269,11 @@ fn wood(size: usize, base: [f32; 3], rng: &mut Rng) -> Texture {
             k *= 0.5;
         }
         // Grain streaks are slightly redder where darker, as in real wood.
-        [base[0] * k * (1.0 + 0.04 * g), base[1] * k, base[2] * k * (1.0 - 0.04 * g)]
+        [
+            base[0] * k * (1.0 + 0.04 * g),
+            base[1] * k,
+            base[2] * k * (1.0 - 0.04 * g),
+        ]
     })
 }
 
@@ -253,8 +291,16 @@ fn veneer(size: usize, base: [f32; 3], rng: &mut Rng) -> Texture {
 fn tiles(size: usize, base: [f32; 3], rng: &mut Rng) -> Texture {
     let n = [2, 3, 4][rng.below(3)];
     let half_grout = (0.005 / TextureKind::Tiles.repeat_m()).max(1.0 / size as f32);
-    let grout = if rng.bernoulli(0.5) { [0.78, 0.77, 0.74] } else { [0.30, 0.29, 0.28] };
-    let alt = if rng.bernoulli(0.3) { Some(scale(base, 0.72)) } else { None };
+    let grout = if rng.bernoulli(0.5) {
+        [0.78, 0.77, 0.74]
+    } else {
+        [0.30, 0.29, 0.28]
+    };
+    let alt = if rng.bernoulli(0.3) {
+        Some(scale(base, 0.72))
+    } else {
+        None
+    };
     let shade: Vec<f32> = (0..n * n).map(|_| 1.0 + 0.06 * sym(rng)).collect();
     let vein = Fbm::new(3, 3, 5, 0.55, size, rng);
     let fine = Lattice::new(size / 2, size / 2, rng);
@@ -286,7 +332,10 @@ fn plaster(size: usize, base: [f32; 3], rng: &mut Rng) -> Texture {
     let fine = Lattice::new(size / 2, size / 2, rng);
     fill(size, |u, v| {
         let ridge = 1.0 - 2.0 * trowel.at(u, v).abs();
-        scale(base, 0.86 + 0.10 * low.at(u, v) + 0.05 * ridge + 0.06 * fine.at(u, v))
+        scale(
+            base,
+            0.86 + 0.10 * low.at(u, v) + 0.05 * ridge + 0.06 * fine.at(u, v),
+        )
     })
 }
 
@@ -351,14 +400,22 @@ fn fabric(size: usize, base: [f32; 3], rng: &mut Rng) -> Texture {
             2 if su != sv => second,
             _ => base,
         };
-        scale(colour, 0.80 + 0.12 * weave + 0.10 * low.at(u, v) + 0.08 * fine.at(u, v))
+        scale(
+            colour,
+            0.80 + 0.12 * weave + 0.10 * low.at(u, v) + 0.08 * fine.at(u, v),
+        )
     })
 }
 
 fn paint(size: usize, base: [f32; 3], rng: &mut Rng) -> Texture {
     let mottle = Fbm::new(4, 4, 5, 0.55, size, rng);
     let stipple = Fbm::new(size / 8, size / 8, 3, 0.6, size, rng);
-    fill(size, |u, v| scale(base, 0.88 + 0.11 * mottle.at(u, v) + 0.08 * stipple.at(u, v)))
+    fill(size, |u, v| {
+        scale(
+            base,
+            0.88 + 0.11 * mottle.at(u, v) + 0.08 * stipple.at(u, v),
+        )
+    })
 }
 
 #[cfg(test)]
@@ -366,12 +423,21 @@ mod tests {
     use super::*;
 
     fn luminance(t: &Texture) -> Vec<f32> {
-        t.rgb.chunks(3).map(|c| 0.299 * c[0] as f32 + 0.587 * c[1] as f32 + 0.114 * c[2] as f32).collect()
+        t.rgb
+            .chunks(3)
+            .map(|c| 0.299 * c[0] as f32 + 0.587 * c[1] as f32 + 0.114 * c[2] as f32)
+            .collect()
     }
 
     /// Mean |difference| between two columns (`step` 1) or rows (`step` n) of an n x n image.
     fn line_diff(l: &[f32], n: usize, a: usize, b: usize, rows: bool) -> f32 {
-        let px = |line: usize, i: usize| if rows { l[line * n + i] } else { l[i * n + line] };
+        let px = |line: usize, i: usize| {
+            if rows {
+                l[line * n + i]
+            } else {
+                l[i * n + line]
+            }
+        };
         (0..n).map(|i| (px(a, i) - px(b, i)).abs()).sum::<f32>() / n as f32
     }
 
@@ -382,13 +448,18 @@ mod tests {
                 let t = generate(kind, 128, &mut Rng::new(seed));
                 let (n, l) = (t.width as usize, luminance(&t));
                 for rows in [false, true] {
-                    let mut inner: Vec<f32> = (0..n - 1).map(|i| line_diff(&l, n, i, i + 1, rows)).collect();
+                    let mut inner: Vec<f32> = (0..n - 1)
+                        .map(|i| line_diff(&l, n, i, i + 1, rows))
+                        .collect();
                     inner.sort_by(f32::total_cmp);
                     // The seam between the last and the first line must look like any pair of
                     // neighbouring lines inside (periodic patterns make the distribution bimodal).
                     let p90 = inner[inner.len() * 9 / 10];
                     let wrap = line_diff(&l, n, n - 1, 0, rows);
-                    assert!(wrap <= p90 + 1.0, "{kind:?} seed {seed} rows {rows}: wrap {wrap}, 90th percentile {p90}");
+                    assert!(
+                        wrap <= p90 + 1.0,
+                        "{kind:?} seed {seed} rows {rows}: wrap {wrap}, 90th percentile {p90}"
+                    );
                 }
             }
         }
@@ -396,7 +467,10 @@ mod tests {
 
     #[test]
     fn every_kind_has_detail_everywhere() {
-        for (kind, colour) in TextureKind::ALL.iter().flat_map(|k| k.palette().iter().map(move |c| (*k, *c))) {
+        for (kind, colour) in TextureKind::ALL
+            .iter()
+            .flat_map(|k| k.palette().iter().map(move |c| (*k, *c)))
+        {
             let t = generate_colored(kind, 128, colour, &mut Rng::new(11));
             let (n, l) = (t.width as usize, luminance(&t));
             let mean = l.iter().sum::<f32>() / l.len() as f32;
@@ -406,13 +480,18 @@ mod tests {
             let mut flat = 0;
             for by in 0..n / 8 {
                 for bx in 0..n / 8 {
-                    let block: Vec<f32> = (0..64).map(|i| l[(by * 8 + i / 8) * n + bx * 8 + i % 8]).collect();
+                    let block: Vec<f32> = (0..64)
+                        .map(|i| l[(by * 8 + i / 8) * n + bx * 8 + i % 8])
+                        .collect();
                     let m = block.iter().sum::<f32>() / 64.0;
                     let s = (block.iter().map(|x| (x - m).powi(2)).sum::<f32>() / 64.0).sqrt();
                     flat += (s < 1.0) as usize;
                 }
             }
-            assert!(flat * 20 < (n / 8) * (n / 8), "{kind:?} {colour:?}: {flat} flat 8x8 blocks");
+            assert!(
+                flat * 20 < (n / 8) * (n / 8),
+                "{kind:?} {colour:?}: {flat} flat 8x8 blocks"
+            );
         }
     }
 
@@ -424,6 +503,9 @@ mod tests {
             assert_ne!(a, generate(kind, 64, &mut Rng::new(6)));
             assert_eq!((a.width, a.height, a.rgb.len()), (64, 64, 64 * 64 * 3));
         }
-        assert_eq!(generate(TextureKind::Paint, 100, &mut Rng::new(1)).width, 128);
+        assert_eq!(
+            generate(TextureKind::Paint, 100, &mut Rng::new(1)).width,
+            128
+        );
     }
 }

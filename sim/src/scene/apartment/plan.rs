@@ -58,9 +58,17 @@ fn int(rng: &mut Rng, lo: i32, hi: i32) -> i32 {
 fn shared(a: Rd, b: Rd) -> Option<(bool, i32, i32, i32)> {
     let span = |lo0: i32, hi0: i32, lo1: i32, hi1: i32| (lo0.max(lo1), hi0.min(hi1));
     let (along_x, line, (lo, hi)) = if a.x1 == b.x0 || b.x1 == a.x0 {
-        (false, if a.x1 == b.x0 { a.x1 } else { a.x0 }, span(a.z0, a.z1, b.z0, b.z1))
+        (
+            false,
+            if a.x1 == b.x0 { a.x1 } else { a.x0 },
+            span(a.z0, a.z1, b.z0, b.z1),
+        )
     } else if a.z1 == b.z0 || b.z1 == a.z0 {
-        (true, if a.z1 == b.z0 { a.z1 } else { a.z0 }, span(a.x0, a.x1, b.x0, b.x1))
+        (
+            true,
+            if a.z1 == b.z0 { a.z1 } else { a.z0 },
+            span(a.x0, a.x1, b.x0, b.x1),
+        )
     } else {
         return None;
     };
@@ -81,7 +89,14 @@ fn door_between(rooms: &[Rd], a: usize, b: usize, width: i32, rng: &mut Rng) -> 
         if c0 <= c1 {
             let c = int(rng, c0, c1);
             let (px, pz) = if along_x { (c, line) } else { (line, c) };
-            return Some(DoorDm { a, b, along_x, px, pz, width });
+            return Some(DoorDm {
+                a,
+                b,
+                along_x,
+                px,
+                pz,
+                width,
+            });
         }
     }
     None
@@ -113,7 +128,11 @@ fn corridor_plan(w: i32, d: i32, rng: &mut Rng) -> Option<Plan> {
     } else {
         (d - cw, vec![(0, d - cw)])
     };
-    let xe = if two && w - xl >= 62 && rng.bernoulli(0.5) { w - int(rng, 30, 40) } else { w };
+    let xe = if two && w - xl >= 62 && rng.bernoulli(0.5) {
+        w - int(rng, 30, 40)
+    } else {
+        w
+    };
     let mut rooms = vec![Rd::new(0, 0, xl, d), Rd::new(xl, zc, xe, zc + cw)];
     let mut kinds = vec![RoomKind::Living, RoomKind::Corridor];
     if xe < w {
@@ -126,10 +145,18 @@ fn corridor_plan(w: i32, d: i32, rng: &mut Rng) -> Option<Plan> {
     for (bi, &(z0, z1)) in bands.iter().enumerate() {
         let target = int(rng, 28, 42);
         let bands_left = bands.len() - bi;
-        let mut k = ((len + target / 2) / target).max(1).min((budget / bands_left).max(1) as i32);
+        let mut k = ((len + target / 2) / target)
+            .max(1)
+            .min((budget / bands_left).max(1) as i32);
         let cuts = loop {
             let cuts: Vec<i32> = (0..=k)
-                .map(|i| if i == 0 || i == k { xl + len * i / k } else { xl + len * i / k + int(rng, -3, 3) })
+                .map(|i| {
+                    if i == 0 || i == k {
+                        xl + len * i / k
+                    } else {
+                        xl + len * i / k + int(rng, -3, 3)
+                    }
+                })
                 .collect();
             if cuts.windows(2).all(|c| c[1] - c[0] >= 22) || k == 1 {
                 break cuts;
@@ -161,11 +188,21 @@ fn corridor_plan(w: i32, d: i32, rng: &mut Rng) -> Option<Plan> {
             doors.push(door_between(&rooms, 1, i, DOOR_W, rng)?);
         }
         if i == kitchen && (!to_corridor || rng.bernoulli(0.5)) {
-            let width = if rng.bernoulli(0.5) { int(rng, 12, 16) } else { DOOR_W };
+            let width = if rng.bernoulli(0.5) {
+                int(rng, 12, 16)
+            } else {
+                DOOR_W
+            };
             doors.push(wide_or_door(&rooms, 0, i, width, rng)?);
         }
     }
-    Some(Plan { w, d, rooms, kinds, doors })
+    Some(Plan {
+        w,
+        d,
+        rooms,
+        kinds,
+        doors,
+    })
 }
 
 /// Recursive splits of the largest room, doors along a random spanning tree grown from the living
@@ -175,8 +212,9 @@ fn split_plan(w: i32, d: i32, rng: &mut Rng) -> Option<Plan> {
     let mut rooms = vec![Rd::new(0, 0, w, d)];
     while rooms.len() < n {
         let splittable = |r: &Rd| (r.x1 - r.x0).max(r.z1 - r.z0) >= 2 * MIN_ROOM;
-        let Some(i) =
-            (0..rooms.len()).filter(|&i| splittable(&rooms[i])).max_by_key(|&i| (rooms[i].area(), usize::MAX - i))
+        let Some(i) = (0..rooms.len())
+            .filter(|&i| splittable(&rooms[i]))
+            .max_by_key(|&i| (rooms[i].area(), usize::MAX - i))
         else {
             break;
         };
@@ -184,11 +222,18 @@ fn split_plan(w: i32, d: i32, rng: &mut Rng) -> Option<Plan> {
         let along_x = r.x1 - r.x0 >= r.z1 - r.z0;
         let len = if along_x { r.x1 - r.x0 } else { r.z1 - r.z0 };
         // Mean of two uniforms: splits near the middle are likelier.
-        let pos = MIN_ROOM + (int(rng, 0, len - 2 * MIN_ROOM) + int(rng, 0, len - 2 * MIN_ROOM)) / 2;
+        let pos =
+            MIN_ROOM + (int(rng, 0, len - 2 * MIN_ROOM) + int(rng, 0, len - 2 * MIN_ROOM)) / 2;
         let (a, b) = if along_x {
-            (Rd::new(r.x0, r.z0, r.x0 + pos, r.z1), Rd::new(r.x0 + pos, r.z0, r.x1, r.z1))
+            (
+                Rd::new(r.x0, r.z0, r.x0 + pos, r.z1),
+                Rd::new(r.x0 + pos, r.z0, r.x1, r.z1),
+            )
         } else {
-            (Rd::new(r.x0, r.z0, r.x1, r.z0 + pos), Rd::new(r.x0, r.z0 + pos, r.x1, r.z1))
+            (
+                Rd::new(r.x0, r.z0, r.x1, r.z0 + pos),
+                Rd::new(r.x0, r.z0 + pos, r.x1, r.z1),
+            )
         };
         rooms[i] = a;
         rooms.push(b);
@@ -204,13 +249,18 @@ fn split_plan(w: i32, d: i32, rng: &mut Rng) -> Option<Plan> {
     while visited.iter().any(|v| !v) {
         let cands: Vec<(usize, usize)> = (0..m)
             .flat_map(|a| (0..m).map(move |b| (a, b)))
-            .filter(|&(a, b)| visited[a] && !visited[b] && shared_len(rooms[a], rooms[b]) >= MIN_SHARED)
+            .filter(|&(a, b)| {
+                visited[a] && !visited[b] && shared_len(rooms[a], rooms[b]) >= MIN_SHARED
+            })
             .collect();
         if cands.is_empty() {
             return None;
         }
         // Homes open mostly onto the living room: its doors weigh three times as much.
-        let weights: Vec<usize> = cands.iter().map(|&(a, _)| if a == living { 3 } else { 1 }).collect();
+        let weights: Vec<usize> = cands
+            .iter()
+            .map(|&(a, _)| if a == living { 3 } else { 1 })
+            .collect();
         let mut pick = rng.below(weights.iter().sum());
         let k = weights.iter().position(|&wt| {
             if pick < wt {
@@ -227,7 +277,10 @@ fn split_plan(w: i32, d: i32, rng: &mut Rng) -> Option<Plan> {
     let mut kinds = vec![RoomKind::Bedroom; m];
     kinds[living] = RoomKind::Living;
     let others = (0..m).filter(|&i| i != living);
-    let bath = others.clone().filter(|&i| degree(i) == 1).min_by_key(|&i| rooms[i].area());
+    let bath = others
+        .clone()
+        .filter(|&i| degree(i) == 1)
+        .min_by_key(|&i| rooms[i].area());
     let bath = bath.or_else(|| others.clone().min_by_key(|&i| rooms[i].area()))?;
     kinds[bath] = RoomKind::Bath;
     if m >= 4 {
@@ -244,13 +297,18 @@ fn split_plan(w: i32, d: i32, rng: &mut Rng) -> Option<Plan> {
             })
             .filter(|&i| i != bath)
             .collect();
-        let pool: Vec<usize> = if near.is_empty() { others.filter(|&i| i != bath).collect() } else { near };
+        let pool: Vec<usize> = if near.is_empty() {
+            others.filter(|&i| i != bath).collect()
+        } else {
+            near
+        };
         kinds[pool[rng.below(pool.len())]] = RoomKind::Kitchen;
     }
     for a in 0..m {
         for b in a + 1..m {
             let in_tree = tree.contains(&(a, b)) || tree.contains(&(b, a));
-            let extra = !in_tree && a != bath && b != bath && shared_len(rooms[a], rooms[b]) >= MIN_SHARED;
+            let extra =
+                !in_tree && a != bath && b != bath && shared_len(rooms[a], rooms[b]) >= MIN_SHARED;
             if extra && rng.bernoulli(0.12) {
                 tree.push((a, b));
             }
@@ -259,21 +317,55 @@ fn split_plan(w: i32, d: i32, rng: &mut Rng) -> Option<Plan> {
     let mut doors = vec![];
     for &(a, b) in &tree {
         let open = kinds[a] == RoomKind::Kitchen || kinds[b] == RoomKind::Kitchen;
-        let width = if open && rng.bernoulli(0.5) { int(rng, 12, 16) } else { DOOR_W };
+        let width = if open && rng.bernoulli(0.5) {
+            int(rng, 12, 16)
+        } else {
+            DOOR_W
+        };
         doors.push(wide_or_door(&rooms, a, b, width, rng)?);
     }
-    Some(Plan { w, d, rooms, kinds, doors })
+    Some(Plan {
+        w,
+        d,
+        rooms,
+        kinds,
+        doors,
+    })
 }
 
 /// A plain three-room flat, for the (never yet seen) case where no random plan works out.
 fn fallback_plan() -> Plan {
-    let rooms = vec![Rd::new(0, 0, 50, 60), Rd::new(50, 0, 90, 35), Rd::new(50, 35, 90, 60)];
+    let rooms = vec![
+        Rd::new(0, 0, 50, 60),
+        Rd::new(50, 0, 90, 35),
+        Rd::new(50, 35, 90, 60),
+    ];
     let kinds = vec![RoomKind::Living, RoomKind::Bedroom, RoomKind::Bath];
     let doors = vec![
-        DoorDm { a: 0, b: 1, along_x: false, px: 50, pz: 15, width: DOOR_W },
-        DoorDm { a: 0, b: 2, along_x: false, px: 50, pz: 48, width: DOOR_W },
+        DoorDm {
+            a: 0,
+            b: 1,
+            along_x: false,
+            px: 50,
+            pz: 15,
+            width: DOOR_W,
+        },
+        DoorDm {
+            a: 0,
+            b: 2,
+            along_x: false,
+            px: 50,
+            pz: 48,
+            width: DOOR_W,
+        },
     ];
-    Plan { w: 90, d: 60, rooms, kinds, doors }
+    Plan {
+        w: 90,
+        d: 60,
+        rooms,
+        kinds,
+        doors,
+    }
 }
 
 /// Mirrors and/or transposes the plan (so corridors and living rooms face every way) and centres
@@ -281,23 +373,33 @@ fn fallback_plan() -> Plan {
 fn orient(p: &mut Plan, rng: &mut Rng) {
     let (w, d) = (p.w, p.d);
     if rng.bernoulli(0.5) {
-        p.rooms.iter_mut().for_each(|r| *r = Rd::new(w - r.x1, r.z0, w - r.x0, r.z1));
+        p.rooms
+            .iter_mut()
+            .for_each(|r| *r = Rd::new(w - r.x1, r.z0, w - r.x0, r.z1));
         p.doors.iter_mut().for_each(|dr| dr.px = w - dr.px);
     }
     if rng.bernoulli(0.5) {
-        p.rooms.iter_mut().for_each(|r| *r = Rd::new(r.x0, d - r.z1, r.x1, d - r.z0));
+        p.rooms
+            .iter_mut()
+            .for_each(|r| *r = Rd::new(r.x0, d - r.z1, r.x1, d - r.z0));
         p.doors.iter_mut().for_each(|dr| dr.pz = d - dr.pz);
     }
     if rng.bernoulli(0.5) {
-        p.rooms.iter_mut().for_each(|r| *r = Rd::new(r.z0, r.x0, r.z1, r.x1));
+        p.rooms
+            .iter_mut()
+            .for_each(|r| *r = Rd::new(r.z0, r.x0, r.z1, r.x1));
         p.doors.iter_mut().for_each(|dr| {
             (dr.px, dr.pz, dr.along_x) = (dr.pz, dr.px, !dr.along_x);
         });
         (p.w, p.d) = (d, w);
     }
     let (ox, oz) = (p.w / 2, p.d / 2);
-    p.rooms.iter_mut().for_each(|r| *r = Rd::new(r.x0 - ox, r.z0 - oz, r.x1 - ox, r.z1 - oz));
-    p.doors.iter_mut().for_each(|dr| (dr.px, dr.pz) = (dr.px - ox, dr.pz - oz));
+    p.rooms
+        .iter_mut()
+        .for_each(|r| *r = Rd::new(r.x0 - ox, r.z0 - oz, r.x1 - ox, r.z1 - oz));
+    p.doors
+        .iter_mut()
+        .for_each(|dr| (dr.px, dr.pz) = (dr.px - ox, dr.pz - oz));
 }
 
 pub(super) fn layout(seed: u64) -> ApartmentLayout {
@@ -314,7 +416,11 @@ pub(super) fn layout(seed: u64) -> ApartmentLayout {
         if !(4500..=14000).contains(&(w * d)) {
             continue;
         }
-        plan = if w >= 95 && rng.bernoulli(0.6) { corridor_plan(w, d, &mut rng) } else { split_plan(w, d, &mut rng) };
+        plan = if w >= 95 && rng.bernoulli(0.6) {
+            corridor_plan(w, d, &mut rng)
+        } else {
+            split_plan(w, d, &mut rng)
+        };
         if plan.is_some() {
             break;
         }
@@ -336,7 +442,11 @@ pub(super) fn layout(seed: u64) -> ApartmentLayout {
         .iter()
         .map(|dr| {
             let (ca, cb) = (rooms[dr.a].center(), rooms[dr.b].center());
-            let normal = if dr.along_x { Vec3::Z * (cb.z - ca.z).signum() } else { Vec3::X * (cb.x - ca.x).signum() };
+            let normal = if dr.along_x {
+                Vec3::Z * (cb.z - ca.z).signum()
+            } else {
+                Vec3::X * (cb.x - ca.x).signum()
+            };
             Door {
                 center: Vec3::new(dr.px as f32 * DM, 0.0, dr.pz as f32 * DM),
                 normal,
@@ -346,5 +456,10 @@ pub(super) fn layout(seed: u64) -> ApartmentLayout {
             }
         })
         .collect();
-    ApartmentLayout { rooms, doors, ceiling_height_m, wall_thickness_m: 0.1 }
+    ApartmentLayout {
+        rooms,
+        doors,
+        ceiling_height_m,
+        wall_thickness_m: 0.1,
+    }
 }

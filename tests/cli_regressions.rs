@@ -1,5 +1,5 @@
-//! Bad input the binary does not yet handle: each test states the wanted behaviour and is ignored
-//! with the bug it shows until `src/` or `sim/` is fixed (run them with `--ignored`).
+//! Bad input the binary once mishandled (found by these tests, since fixed): each test states the
+//! wanted behaviour.
 
 use std::path::Path;
 use std::process::{Command, Output};
@@ -25,7 +25,6 @@ fn episode_file(dir: &Path, name: &str, scene: &str, start: &str) -> String {
 }
 
 #[test]
-#[ignore = "bug: GeodesicField::best_vertex overflows `i0 + 1` (sim/src/nav/geodesic.rs, best_vertex) for a start at 1e30 m"]
 fn render_of_an_episode_starting_far_outside_the_scene_does_not_panic() {
     let t = tempfile::tempdir().unwrap();
     let f = episode_file(t.path(), "far.json", "val/0", "[1e30,0,1e30]");
@@ -49,7 +48,6 @@ fn render_of_an_episode_starting_far_outside_the_scene_does_not_panic() {
 }
 
 #[test]
-#[ignore = "bug: render --episodes does not check the episode's start against the scene (the --pose path does)"]
 fn render_refuses_an_episode_whose_start_has_no_floor() {
     let t = tempfile::tempdir().unwrap();
     let f = episode_file(t.path(), "off.json", "val/0", "[100,0,100]");
@@ -73,7 +71,6 @@ fn render_refuses_an_episode_whose_start_has_no_floor() {
 }
 
 #[test]
-#[ignore = "bug: render --scene val/3 --episodes <val/0 episodes> silently renders val/0's start inside val/3"]
 fn render_refuses_an_episode_of_another_scene() {
     let t = tempfile::tempdir().unwrap();
     let ep = t.path().join("e.json.gz");
@@ -111,7 +108,6 @@ fn render_refuses_an_episode_of_another_scene() {
 }
 
 #[test]
-#[ignore = "bug: --hfov is not validated: 0, 180, -10 and nan all render and exit 0"]
 fn render_rejects_an_hfov_outside_0_to_180_degrees() {
     let t = tempfile::tempdir().unwrap();
     for hfov in ["0", "180", "-10", "nan"] {
@@ -136,7 +132,6 @@ fn render_rejects_an_hfov_outside_0_to_180_degrees() {
 }
 
 #[test]
-#[ignore = "bug: NavGrid::build's 'no floor found in the scene' (sim/src/nav/grid.rs:66) does not name the mesh file"]
 fn a_mesh_without_a_floor_is_reported_naming_the_file() {
     let t = tempfile::tempdir().unwrap();
     let p = t.path().join("wall.obj");
@@ -148,7 +143,6 @@ fn a_mesh_without_a_floor_is_reported_naming_the_file() {
 }
 
 #[test]
-#[ignore = "bug: SimError::Io shows its source in Display and as source(), so `{:#}` prints the OS error twice"]
 fn a_missing_episode_file_states_the_os_error_once() {
     let t = tempfile::tempdir().unwrap();
     let p = t.path().join("missing.json.gz");
