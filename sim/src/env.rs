@@ -10,7 +10,7 @@ use crate::agent::{Action, AgentState};
 use crate::collision::{AgentBody, CollisionWorld};
 use crate::nav::{GeodesicField, NavGrid, NavGridParams};
 use crate::noise::actuation::ActuationNoise;
-use crate::render::{raster::Scratch, CameraSpec, RenderOptions, Renderer};
+use crate::render::{raster::with_scratch, CameraSpec, RenderOptions, Renderer};
 use crate::rng::Rng;
 use crate::scene::Scene;
 use crate::task::episode::Episode;
@@ -279,8 +279,26 @@ impl BatchEnv {
 
     /// Replaces env `i` (e.g. with the next episode) and renders its first observation.
     pub fn replace(&mut self, i: usize, env: NavEnv) {
+        assert_eq!(
+            env.config.camera, self.camera,
+            "one camera spec for the whole batch"
+        );
         self.envs[i] = env;
-        self.render();
+        let px = self.camera.width * self.camera.height;
+        let e = &self.envs[i];
+        let (rgb, depth) = (
+            &mut self.rgb[i * px * 3..(i + 1) * px * 3],
+            &mut self.depth_m[i * px..(i + 1) * px],
+        );
+        with_scratch(|s| {
+            e.assets.renderer.render_into(
+                &self.camera,
+                &self.camera.pose_of(&e.state),
+                s,
+                rgb,
+                depth,
+            )
+        });
     }
 
     fn render(&mut self) {
@@ -290,10 +308,149 @@ impl BatchEnv {
             .par_chunks_mut(px * 3)
             .zip(self.depth_m.par_chunks_mut(px))
             .zip(self.envs.par_iter())
-            .for_each_init(Scratch::default, |s, ((rgb, depth), e)| {
-                e.assets
-                    .renderer
-                    .render_into(cam, &cam.pose_of(&e.state), s, rgb, depth)
+            .for_each(|((rgb, depth), e)| {
+                with_scratch(|s| {
+                    e.assets
+                        .renderer
+                        .render_into(cam, &cam.pose_of(&e.state), s, rgb, depth)
+                })
             });
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use crate::nav::ShortestPathFollower;
+    use crate::scene::apartment::{split_scene, Split};
+    use crate::task::episode::{sample_episodes, EpisodeRules};
+
+    fn assets() -> Arc<SceneAssets> {
+        Arc::new(
+            SceneAssets::new(
+                split_scene(Split::Val, 1).unwrap(),
+                AgentBody::default(),
+                RenderOptions::default(),
+            )
+            .unwrap(),
+        )
+    }
+
+    fn small() -> EnvConfig {
+        EnvConfig {
+            camera: CameraSpec::new(32, 24),
+            actuation: ActuationNoise::noiseless(),
+            ..Default::default()
+        }
+    }
+
+    #[test]
+    fn noiseless_expert_succeeds_and_the_static_pointgoal_never_changes() {
+        let a = assets();
+        let eps = sample_episodes(
+            &a.grid,
+            "val/1",
+            3,
+            &EpisodeRules::default(),
+            &mut Rng::new(5),
+        )
+        .unwrap();
+        let expert = ShortestPathFollower::default();
+        for ep in &eps {
+            let mut env = NavEnv::new(a.clone(), small(), ep, 1).unwrap();
+            let goal0 = env.proprio().pointgoal;
+            assert!(
+                (goal0[0] - (env.goal - env.true_state().position).length()).abs() < 1e-3,
+                "rho is the start distance"
+            );
+            assert_eq!(
+                env.oracle_pointgoal_with_gps_compass(),
+                goal0,
+                "at the start the oracle equals the static goal"
+            );
+            let mut last = None;
+            while !env.is_done() {
+                let act = expert.next_action(env.geodesic_field(), &a.world, &env.true_state());
+                last = Some(env.step(act));
+                assert_eq!(
+                    env.proprio().pointgoal,
+                    goal0,
+                    "the static pointgoal is given once"
+                );
+                assert_eq!(env.proprio().prev_action, Some(act));
+            }
+            let m = last.unwrap().metrics.unwrap();
+            assert!(m.success, "episode {}: {m:?}", ep.episode_id);
+            assert!(
+                m.spl > 0.6 && m.spl <= 1.0,
+                "episode {}: spl {}",
+                ep.episode_id,
+                m.spl
+            );
+        }
+    }
+
+    #[test]
+    fn walking_into_a_wall_stops_at_contact_and_sets_the_collision_flag() {
+        let a = assets();
+        let ep = &sample_episodes(
+            &a.grid,
+            "val/1",
+            1,
+            &EpisodeRules::default(),
+            &mut Rng::new(9),
+        )
+        .unwrap()[0];
+        let mut env = NavEnv::new(a.clone(), small(), ep, 1).unwrap();
+        let mut collided_at = None;
+        for k in 0..200 {
+            let before = env.true_state();
+            env.step(Action::MoveForward);
+            if env.proprio().collided {
+                let moved = env.true_state().position - before.position;
+                // No sliding: any motion is along the heading, never sideways.
+                assert!(
+                    moved.dot(before.right()).abs() < 1e-4,
+                    "slid sideways by {moved}"
+                );
+                assert!(moved.length() < 0.25 - 1e-4, "a collided step is cut short");
+                assert!(
+                    a.world.is_free(env.true_state().position),
+                    "stopped out of contact"
+                );
+                collided_at = Some(k);
+                break;
+            }
+        }
+        assert!(
+            collided_at.is_some(),
+            "200 steps forward in an apartment meet a wall"
+        );
+    }
+
+    #[test]
+    fn batch_env_renders_each_env_as_its_renderer_does() {
+        let a = assets();
+        let eps = sample_episodes(
+            &a.grid,
+            "val/1",
+            3,
+            &EpisodeRules::default(),
+            &mut Rng::new(2),
+        )
+        .unwrap();
+        let envs: Vec<NavEnv> = eps
+            .iter()
+            .map(|e| NavEnv::new(a.clone(), small(), e, 3).unwrap())
+            .collect();
+        let mut b = BatchEnv::new(envs);
+        b.step(&[Action::TurnLeft, Action::MoveForward, Action::TurnRight]);
+        let px = 32 * 24;
+        for (i, e) in b.envs.iter().enumerate() {
+            let cam = CameraSpec::new(32, 24);
+            let f = a.renderer.render(&cam, &cam.pose_of(&e.true_state()));
+            assert_eq!(&b.rgb[i * px * 3..(i + 1) * px * 3], &f.rgb[..]);
+            assert_eq!(&b.depth_m[i * px..(i + 1) * px], &f.depth_m[..]);
+        }
     }
 }
