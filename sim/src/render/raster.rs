@@ -110,10 +110,19 @@ fn draw_mesh(mesh: &RenderMesh, verts: &[Vec3], k: &Intrinsics, cull: bool, s: &
         if p.iter().all(|v| -v.z < NEAR_M) {
             continue;
         }
+        // Cheap f32 rejection of clearly back-facing triangles (about half of a closed scene);
+        // the f64 test below decides the close calls.
+        if cull {
+            let n32 = (p[1] - p[0]).cross(p[2] - p[0]);
+            if n32.dot(p[0]) > 1e-4 * n32.length() * p[0].length() {
+                continue;
+            }
+        }
         let [a, b, c] = p.map(|v| v.as_dvec3());
         let n = (b - a).cross(c - a);
-        let plane_d = n.dot(a); // the plane is n . X = plane_d
-                                // The optical centre sees the front face when it lies on the side n points to.
+        // The plane is n . X = plane_d; the optical centre sees the front face when it lies on the
+        // side n points to.
+        let plane_d = n.dot(a);
         if plane_d.abs() < 1e-12 * n.length().max(1e-30) || (cull && plane_d >= 0.0) {
             continue;
         }

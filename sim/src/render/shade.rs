@@ -41,14 +41,15 @@ pub fn shade(r: &Renderer, cam: &CameraSpec, s: &Scratch, rgb: &mut [u8], depth_
     for j in 0..s.height {
         let y = j as f32 + 0.5 - k.cy;
         let row = j * w;
-        let tri = &s.tri[row..row + w];
-        let inv_depth = &s.inv_depth[row..row + w];
+        // To the end of the buffers: their LANES entries of padding let 8-wide reads overrun a row.
+        let tri = &s.tri[row..];
+        let inv_depth = &s.inv_depth[row..];
         let rgb = &mut rgb[row * 3..(row + w) * 3];
         let depth = &mut depth_m[row..row + w];
         let mut i = 0;
         while i < w {
             let t = tri[i];
-            let end = i + 1 + tri[i + 1..].iter().take_while(|&&x| x == t).count();
+            let end = run_end(tri, i, w, t);
             if t == NO_TRIANGLE {
                 rgb[i * 3..end * 3].fill(0);
                 depth[i..end].fill(0.0);
@@ -65,7 +66,7 @@ pub fn shade(r: &Renderer, cam: &CameraSpec, s: &Scratch, rgb: &mut [u8], depth_
                     tex,
                     c as f32 + 0.5 - k.cx,
                     y,
-                    &inv_depth[c..c + n],
+                    &inv_depth[c..c + n.div_ceil(LANES) * LANES],
                     &mut depth[c..c + n],
                     &mut b,
                 );
@@ -82,6 +83,40 @@ pub fn shade(r: &Renderer, cam: &CameraSpec, s: &Scratch, rgb: &mut [u8], depth_
             }
             i = end;
         }
+    }
+}
+
+/// The end of the run of pixels drawn by triangle `t` that starts at `i` (at most `w`). `tri` must
+/// extend LANES entries past `w` (the scratch buffer's padding).
+#[inline(always)]
+fn run_end(tri: &[u32], i: usize, w: usize, t: u32) -> usize {
+    let mut j = i + 1;
+    #[cfg(target_feature = "avx2")]
+    // SAFETY: AVX2 is enabled at compile time; j < w and `tri` extends LANES past w, so each
+    // 8-lane load stays inside `tri` (checked by the assertion).
+    unsafe {
+        use std::arch::x86_64::*;
+        assert!(tri.len() >= w + LANES);
+        let vt = _mm256_set1_epi32(t as i32);
+        while j < w {
+            let eq = _mm256_cmpeq_epi32(
+                _mm256_loadu_si256(tri.as_ptr().add(j) as *const __m256i),
+                vt,
+            );
+            let same = _mm256_movemask_ps(_mm256_castsi256_ps(eq)) as u32;
+            if same != 0xff {
+                return (j + (!same).trailing_zeros() as usize).min(w);
+            }
+            j += LANES;
+        }
+        w
+    }
+    #[cfg(not(target_feature = "avx2"))]
+    {
+        while j < w && tri[j] == t {
+            j += 1;
+        }
+        j
     }
 }
 
@@ -103,13 +138,13 @@ fn addresses(
     let (u_row, v_row) = (ua[1] * y + ua[2], va[1] * y + va[2]);
     let side0 = (1u32 << tex.log2_size) as f32;
     let (log2_size, max_level) = (tex.log2_size, tex.levels as i32 - 1);
-    let n = inv_depth.len();
-    let mut inv = [1.0f32; BLOCK];
-    inv[..n].copy_from_slice(inv_depth);
+    // `inv_depth` covers whole lanes; the pixels past `n` (of other triangles, or padding, maybe
+    // 0 = infinitely far) yield garbage that wrap_unit and the clamps keep in range; it is never stored.
+    let n = depth.len();
     let mut dep = [0.0f32; BLOCK];
     for c in 0..n.div_ceil(LANES) {
         let r = c * LANES..(c + 1) * LANES;
-        let inv: &[f32; LANES] = inv[r.clone()].try_into().unwrap();
+        let inv: &[f32; LANES] = inv_depth[r.clone()].try_into().unwrap();
         let dep: &mut [f32; LANES] = (&mut dep[r.clone()]).try_into().unwrap();
         let [i0, i1, i2, i3] = &mut b.idx;
         let i0: &mut [u32; LANES] = (&mut i0[r.clone()]).try_into().unwrap();
