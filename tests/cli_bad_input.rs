@@ -1,45 +1,15 @@
 //! Bad input never panics: the real binary, fed broken meshes, episode files and arguments, exits
 //! non-zero with an `error:` line that names the offending file or argument.
 
-use std::ffi::OsString;
+mod common;
+
+use common::{episode_json, fails_cleanly, render_8x8_args, uvonav, write_file};
 use std::io::Write;
 use std::path::Path;
-use std::process::Command;
-
-/// Runs uvonav and asserts a clean failure: non-zero exit (not Rust's panic code 101), "error"
-/// and every `needle` on stderr, and no "panicked".
-fn fails_cleanly<S: Into<OsString> + Clone>(args: &[S], needles: &[&str]) {
-    let args: Vec<OsString> = args.iter().cloned().map(Into::into).collect();
-    let out = Command::new(env!("CARGO_BIN_EXE_uvonav"))
-        .args(&args)
-        .output()
-        .expect("running uvonav");
-    let stderr = String::from_utf8_lossy(&out.stderr);
-    assert!(
-        !stderr.contains("panicked"),
-        "uvonav {args:?} panicked:\n{stderr}"
-    );
-    assert!(
-        !out.status.success() && out.status.code() != Some(101),
-        "uvonav {args:?} exited with {:?}:\n{stderr}",
-        out.status
-    );
-    assert!(
-        stderr.contains("error"),
-        "uvonav {args:?}: no 'error' in:\n{stderr}"
-    );
-    for n in needles {
-        assert!(
-            stderr.contains(n),
-            "uvonav {args:?}: stderr does not name '{n}':\n{stderr}"
-        );
-    }
-}
 
 /// `scene info` and `render` of a mesh file both fail cleanly, naming the file.
 fn mesh_fails_cleanly(dir: &Path, name: &str, bytes: &[u8]) {
-    let p = dir.join(name);
-    std::fs::write(&p, bytes).unwrap();
+    let p = write_file(dir, name, bytes);
     let s = p.to_str().unwrap();
     fails_cleanly(&["scene", "info", "--scene", s], &[name]);
     let out = dir.join(format!("render-{name}"));
@@ -132,8 +102,7 @@ fn obj_files_with_missing_materials_or_textures_fail_cleanly_naming_the_missing_
     );
     std::fs::write(d.join("m.mtl"), b"newmtl m\nmap_Kd missing-texture.png\n").unwrap();
     let obj = b"mtllib m.mtl\nusemtl m\nv -2 0 -2\nv 2 0 -2\nv 2 0 2\nvt 0 0\nf 1/1 3/1 2/1\n";
-    let p = d.join("no-tex.obj");
-    std::fs::write(&p, obj).unwrap();
+    let p = write_file(d, "no-tex.obj", obj);
     fails_cleanly(
         &["scene", "info", "--scene", p.to_str().unwrap()],
         &["missing-texture.png"],
@@ -144,13 +113,8 @@ fn obj_files_with_missing_materials_or_textures_fail_cleanly_naming_the_missing_
 fn every_truncation_of_a_valid_glb_fails_cleanly_naming_the_file() {
     let t = tempfile::tempdir().unwrap();
     let glb = floor_glb();
-    let whole = t.path().join("floor.glb");
-    std::fs::write(&whole, &glb).unwrap();
-    let out = Command::new(env!("CARGO_BIN_EXE_uvonav"))
-        .args(["scene", "info", "--scene"])
-        .arg(&whole)
-        .output()
-        .unwrap();
+    let whole = write_file(t.path(), "floor.glb", &glb);
+    let out = uvonav(&["scene", "info", "--scene", whole.to_str().unwrap()]);
     let stdout = String::from_utf8_lossy(&out.stdout);
     assert!(
         out.status.success() && stdout.contains("2 triangles"),
@@ -177,8 +141,7 @@ fn every_truncation_of_a_valid_glb_fails_cleanly_naming_the_file() {
     ];
     for cut in cuts {
         let name = format!("cut-{cut}.glb");
-        let p = t.path().join(&name);
-        std::fs::write(&p, &glb[..cut]).unwrap();
+        let p = write_file(t.path(), &name, &glb[..cut]);
         fails_cleanly(&["scene", "info", "--scene", p.to_str().unwrap()], &[&name]);
     }
 }
@@ -286,7 +249,7 @@ fn bad_arguments_fail_cleanly_naming_the_argument() {
 fn bad_episode_files_fail_cleanly_naming_the_file() {
     let t = tempfile::tempdir().unwrap();
     let d = t.path();
-    let good = r#"{"episodes":[{"episode_id":"0","scene_id":"val/0","start_position":[1,0,1],"start_rotation":[0,0,0,1],"goals":[{"position":[2,0,2],"radius":null}]}]}"#;
+    let good = episode_json("val/0", "[1,0,1]", "[2,0,2]");
     let mut gz = flate2_free_gzip_of(good.as_bytes());
     gz.truncate(gz.len() / 2);
     let cases: Vec<(&str, Vec<u8>)> = vec![
@@ -307,41 +270,20 @@ fn bad_episode_files_fail_cleanly_naming_the_file() {
             good.replace("[0,0,0,1]", "[0,0,0,2]").into_bytes(),
         ),
     ];
-    let r = d.join("r");
     for (name, bytes) in cases {
-        let p = d.join(name);
-        std::fs::write(&p, bytes).unwrap();
-        let args = [
-            "render",
-            "--scene",
-            "val/0",
-            "--res",
-            "8x8",
-            "--episodes",
-            p.to_str().unwrap(),
-            "--out",
-            r.to_str().unwrap(),
-        ];
-        fails_cleanly(&args, &[name]);
+        let p = write_file(d, name, bytes);
+        episodes_fail_cleanly(d, &p, &[], &[name]);
     }
-    let p = d.join("ok.json");
-    std::fs::write(&p, good).unwrap();
-    fails_cleanly(
-        &[
-            "render",
-            "--scene",
-            "val/0",
-            "--res",
-            "8x8",
-            "--episodes",
-            p.to_str().unwrap(),
-            "--episode-id",
-            "7",
-            "--out",
-            d.join("r").to_str().unwrap(),
-        ],
-        &["ok.json", "'7'"],
-    );
+    let p = write_file(d, "ok.json", good);
+    episodes_fail_cleanly(d, &p, &["--episode-id", "7"], &["ok.json", "'7'"]);
+}
+
+/// `render --scene val/0 --res 8x8 --episodes <episodes> <extra> --out <d>/r` fails cleanly,
+/// naming every one of `needles`.
+fn episodes_fail_cleanly(d: &Path, episodes: &Path, extra: &[&str], needles: &[&str]) {
+    let mut args = vec!["--episodes", episodes.to_str().unwrap()];
+    args.extend_from_slice(extra);
+    fails_cleanly(&render_8x8_args("val/0", &args, &d.join("r")), needles);
 }
 
 /// A gzip member holding `data` in stored (uncompressed) deflate blocks, so this test needs no
@@ -363,9 +305,8 @@ fn flate2_free_gzip_of(data: &[u8]) -> Vec<u8> {
 #[test]
 fn the_stored_gzip_helper_makes_files_sim_reads() {
     let t = tempfile::tempdir().unwrap();
-    let good = r#"{"episodes":[{"episode_id":"0","scene_id":"val/0","start_position":[1,0,1],"start_rotation":[0,0,0,1],"goals":[{"position":[2,0,2],"radius":null}]}]}"#;
-    let p = t.path().join("e.json.gz");
-    std::fs::write(&p, flate2_free_gzip_of(good.as_bytes())).unwrap();
+    let good = episode_json("val/0", "[1,0,1]", "[2,0,2]");
+    let p = write_file(t.path(), "e.json.gz", flate2_free_gzip_of(good.as_bytes()));
     assert_eq!(
         sim::task::episode::read_episodes(&p)
             .unwrap()

@@ -1,8 +1,11 @@
 //! End-to-end tests of `uvonav gen-dataset`: the real binary on a tiny dataset (2 val scenes,
 //! 32x24, 1200 steps = 2 chunks), checked through the crate's own chunk reader.
 
+mod common;
+
+use common::{stderr, uvonav_no_panic};
 use std::path::{Path, PathBuf};
-use std::process::{Command, Output};
+use std::process::Output;
 use std::sync::OnceLock;
 use uvonav::dataset::format::{crc32, read_poses, Chunk, NO_ACTION};
 use uvonav::dataset::generate::read_manifest;
@@ -28,16 +31,7 @@ fn gen(dir: &Path, seed: &str, extra: &[&str]) -> Output {
     ];
     args.push(dir.to_str().unwrap());
     args.extend_from_slice(extra);
-    let out = Command::new(env!("CARGO_BIN_EXE_uvonav"))
-        .args(&args)
-        .output()
-        .expect("running uvonav");
-    let stderr = String::from_utf8_lossy(&out.stderr);
-    assert!(
-        !stderr.contains("panicked"),
-        "uvonav {args:?} panicked:\n{stderr}"
-    );
-    out
+    uvonav_no_panic(&args)
 }
 
 fn gen_ok(dir: &Path, seed: &str, extra: &[&str]) -> String {
@@ -299,7 +293,7 @@ fn rerunning_a_complete_dataset_does_nothing() {
     let (_t, dir) = copy_of_base();
     let out = gen(&dir, "1", &[]);
     assert!(out.status.success());
-    assert!(String::from_utf8_lossy(&out.stderr).contains("nothing to do"));
+    assert!(stderr(&out).contains("nothing to do"));
     assert_same_files(base(), &dir);
 }
 
@@ -307,7 +301,7 @@ fn rerunning_a_complete_dataset_does_nothing() {
 fn a_folder_holding_another_configuration_is_refused() {
     let (_t, dir) = copy_of_base();
     let out = gen(&dir, "1", &["--noise-multiplier", "1.0"]);
-    let stderr = String::from_utf8_lossy(&out.stderr);
+    let stderr = stderr(&out);
     assert!(!out.status.success());
     assert!(
         stderr.contains("error")

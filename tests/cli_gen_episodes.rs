@@ -1,25 +1,14 @@
 //! End-to-end tests of `uvonav gen-episodes`: the real binary writes habitat PointNav-v1 files that
 //! the simulator reads back, deterministically, with episodes that agree with the scene's geometry.
 
+mod common;
+
+use common::uvonav_ok;
 use sim::env::SceneAssets;
 use sim::nav::GeodesicField;
 use sim::scene::apartment::{split_scene, Split};
 use sim::task::episode::{read_episodes, EpisodeFile};
 use std::path::Path;
-use std::process::Command;
-
-fn uvonav_ok(args: &[&str]) -> String {
-    let out = Command::new(env!("CARGO_BIN_EXE_uvonav"))
-        .args(args)
-        .output()
-        .expect("running uvonav");
-    let stderr = String::from_utf8_lossy(&out.stderr);
-    assert!(
-        out.status.success() && !stderr.contains("panicked"),
-        "uvonav {args:?} failed:\n{stderr}"
-    );
-    String::from_utf8_lossy(&out.stdout).into_owned()
-}
 
 fn gen(out: &Path, scenes: &str, per_scene: &str, seed: &str) -> EpisodeFile {
     let stdout = uvonav_ok(&[

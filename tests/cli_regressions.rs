@@ -1,44 +1,22 @@
 //! Bad input the binary once mishandled (found by these tests, since fixed): each test states the
 //! wanted behaviour.
 
+mod common;
+
+use common::{episode_file, render_8x8_args, stderr, uvonav, write_file};
 use std::path::Path;
-use std::process::{Command, Output};
+use std::process::Output;
 
-fn uvonav(args: &[&str]) -> Output {
-    Command::new(env!("CARGO_BIN_EXE_uvonav"))
-        .args(args)
-        .output()
-        .expect("running uvonav")
-}
-
-fn stderr(o: &Output) -> String {
-    String::from_utf8_lossy(&o.stderr).into_owned()
-}
-
-fn episode_file(dir: &Path, name: &str, scene: &str, start: &str) -> String {
-    let p = dir.join(name);
-    let json = format!(
-        r#"{{"episodes":[{{"episode_id":"0","scene_id":"{scene}","start_position":{start},"start_rotation":[0,0,0,1],"goals":[{{"position":[1,0,1],"radius":null}}]}}]}}"#
-    );
-    std::fs::write(&p, json).unwrap();
-    p.to_str().unwrap().to_owned()
+/// Renders `scene` at 8x8 into `dir/r` with `extra` arguments and returns how uvonav ended.
+fn render_8x8(dir: &Path, scene: &str, extra: &[&str]) -> Output {
+    uvonav(&render_8x8_args(scene, extra, &dir.join("r")))
 }
 
 #[test]
 fn render_of_an_episode_starting_far_outside_the_scene_does_not_panic() {
     let t = tempfile::tempdir().unwrap();
     let f = episode_file(t.path(), "far.json", "val/0", "[1e30,0,1e30]");
-    let o = uvonav(&[
-        "render",
-        "--scene",
-        "val/0",
-        "--res",
-        "8x8",
-        "--episodes",
-        &f,
-        "--out",
-        t.path().join("r").to_str().unwrap(),
-    ]);
+    let o = render_8x8(t.path(), "val/0", &["--episodes", &f]);
     let e = stderr(&o);
     assert!(!e.contains("panicked"), "{e}");
     assert!(
@@ -51,17 +29,7 @@ fn render_of_an_episode_starting_far_outside_the_scene_does_not_panic() {
 fn render_refuses_an_episode_whose_start_has_no_floor() {
     let t = tempfile::tempdir().unwrap();
     let f = episode_file(t.path(), "off.json", "val/0", "[100,0,100]");
-    let o = uvonav(&[
-        "render",
-        "--scene",
-        "val/0",
-        "--res",
-        "8x8",
-        "--episodes",
-        &f,
-        "--out",
-        t.path().join("r").to_str().unwrap(),
-    ]);
+    let o = render_8x8(t.path(), "val/0", &["--episodes", &f]);
     let e = stderr(&o);
     assert!(
         !o.status.success() && e.contains("error") && e.contains("off.json"),
@@ -86,19 +54,11 @@ fn render_refuses_an_episode_of_another_scene() {
         ep.to_str().unwrap(),
     ]);
     assert!(o.status.success(), "{}", stderr(&o));
-    let o = uvonav(&[
-        "render",
-        "--scene",
+    let o = render_8x8(
+        t.path(),
         "val/3",
-        "--res",
-        "8x8",
-        "--episodes",
-        ep.to_str().unwrap(),
-        "--episode-id",
-        "1",
-        "--out",
-        t.path().join("r").to_str().unwrap(),
-    ]);
+        &["--episodes", ep.to_str().unwrap(), "--episode-id", "1"],
+    );
     let e = stderr(&o);
     assert!(
         !o.status.success() && e.contains("val/0") && e.contains("val/3"),
@@ -111,17 +71,7 @@ fn render_refuses_an_episode_of_another_scene() {
 fn render_rejects_an_hfov_outside_0_to_180_degrees() {
     let t = tempfile::tempdir().unwrap();
     for hfov in ["0", "180", "-10", "nan"] {
-        let o = uvonav(&[
-            "render",
-            "--scene",
-            "val/0",
-            "--res",
-            "8x8",
-            "--hfov",
-            hfov,
-            "--out",
-            t.path().join("r").to_str().unwrap(),
-        ]);
+        let o = render_8x8(t.path(), "val/0", &["--hfov", hfov]);
         let e = stderr(&o);
         assert!(
             !o.status.success() && e.contains("hfov"),
@@ -134,8 +84,11 @@ fn render_rejects_an_hfov_outside_0_to_180_degrees() {
 #[test]
 fn a_mesh_without_a_floor_is_reported_naming_the_file() {
     let t = tempfile::tempdir().unwrap();
-    let p = t.path().join("wall.obj");
-    std::fs::write(&p, b"v 0 0 0\nv 0 1 0\nv 0 0 1\nf 1 2 3\n").unwrap();
+    let p = write_file(
+        t.path(),
+        "wall.obj",
+        b"v 0 0 0\nv 0 1 0\nv 0 0 1\nf 1 2 3\n",
+    );
     let o = uvonav(&["scene", "info", "--scene", p.to_str().unwrap()]);
     let e = stderr(&o);
     assert!(!o.status.success() && !e.contains("panicked"));
@@ -146,17 +99,7 @@ fn a_mesh_without_a_floor_is_reported_naming_the_file() {
 fn a_missing_episode_file_states_the_os_error_once() {
     let t = tempfile::tempdir().unwrap();
     let p = t.path().join("missing.json.gz");
-    let o = uvonav(&[
-        "render",
-        "--scene",
-        "val/0",
-        "--res",
-        "8x8",
-        "--episodes",
-        p.to_str().unwrap(),
-        "--out",
-        t.path().join("r").to_str().unwrap(),
-    ]);
+    let o = render_8x8(t.path(), "val/0", &["--episodes", p.to_str().unwrap()]);
     let e = stderr(&o);
     assert!(!o.status.success() && e.contains("missing.json.gz"), "{e}");
     assert_eq!(e.matches("No such file or directory").count(), 1, "{e}");

@@ -1,26 +1,14 @@
 //! End-to-end tests of `uvonav render` and `uvonav scene export|info`: the real binary writes
 //! images that decode at the asked size, and an exported OBJ is a scene as good as the original.
 
+mod common;
+
+use common::{stderr, uvonav, uvonav_ok};
 use image::DynamicImage;
 use sim::env::SceneAssets;
 use sim::rng::Rng;
 use sim::scene::apartment::{split_scene, Split};
 use std::path::Path;
-use std::process::Command;
-
-/// Runs uvonav, asserts it succeeded without a panic, and returns its stdout.
-fn uvonav_ok(args: &[&str]) -> String {
-    let out = Command::new(env!("CARGO_BIN_EXE_uvonav"))
-        .args(args)
-        .output()
-        .expect("running uvonav");
-    let stderr = String::from_utf8_lossy(&out.stderr);
-    assert!(
-        out.status.success() && !stderr.contains("panicked"),
-        "uvonav {args:?} failed:\n{stderr}"
-    );
-    String::from_utf8_lossy(&out.stdout).into_owned()
-}
 
 fn render(scene: &str, res: &str, out: &Path, extra: &[&str]) -> String {
     let mut args = vec![
@@ -156,21 +144,18 @@ fn render_at_a_navigable_pose_starts_there_and_the_yaw_turns_the_view() {
 #[test]
 fn render_at_a_pose_with_no_floor_fails_with_a_message() {
     let t = tempfile::tempdir().unwrap();
-    let out = Command::new(env!("CARGO_BIN_EXE_uvonav"))
-        .args([
-            "render",
-            "--scene",
-            "val/1",
-            "--res",
-            "32x24",
-            "--pose",
-            "100,-100,0",
-            "--out",
-        ])
-        .arg(t.path())
-        .output()
-        .unwrap();
-    let stderr = String::from_utf8_lossy(&out.stderr);
+    let out = uvonav(&[
+        "render",
+        "--scene",
+        "val/1",
+        "--res",
+        "32x24",
+        "--pose",
+        "100,-100,0",
+        "--out",
+        t.path().to_str().unwrap(),
+    ]);
+    let stderr = stderr(&out);
     assert!(!out.status.success());
     assert!(
         stderr.contains("error") && stderr.contains("100,-100,0") && stderr.contains("no floor"),
