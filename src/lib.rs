@@ -3,6 +3,7 @@
 
 pub mod cli;
 pub mod dataset;
+pub mod ops;
 pub mod progress;
 pub mod scenes;
 pub mod viz;

@@ -1,6 +1,7 @@
 //! The command line: one subcommand per job, each in its own file; this module only parses and
 //! dispatches.
 
+mod dataset;
 mod episodes;
 mod gen_dataset;
 mod render;
@@ -28,6 +29,8 @@ enum Command {
     GenDataset(gen_dataset::Args),
     /// Generate PointNav-v1 episode files (habitat json.gz) for a split.
     GenEpisodes(episodes::Args),
+    /// Reports on a VO dataset: motion statistics against CP-Net's bins (paper Fig. 2).
+    Dataset(dataset::Args),
     /// Inspect or export scenes.
     Scene(scene::Args),
 }
@@ -37,6 +40,7 @@ pub fn run() -> Result<()> {
         Command::Render(a) => render::run(a),
         Command::GenDataset(a) => gen_dataset::run(a),
         Command::GenEpisodes(a) => episodes::run(a),
+        Command::Dataset(a) => dataset::run(a),
         Command::Scene(a) => scene::run(a),
     }
 }

@@ -161,57 +161,86 @@ pub struct Chunk {
     bytes: Vec<u8>,
 }
 
+/// Parses and checks a chunk header; `file_len` is the chunk's size in bytes.
+fn parse_header(head: &[u8], file_len: usize, path: &Path) -> Result<Layout> {
+    let ctx = |m: String| anyhow::anyhow!("dataset chunk {}: {m}", path.display());
+    if head.len() < HEADER_BYTES || &head[..8] != MAGIC {
+        return Err(ctx(format!(
+            "not a uvonav chunk (bad magic or {file_len} bytes)"
+        )));
+    }
+    let word =
+        |i: usize| u32::from_le_bytes(head[8 + 4 * i..12 + 4 * i].try_into().unwrap()) as usize;
+    let (version, w, h, n, scale) = (word(0) as u32, word(1), word(2), word(3), word(4) as u32);
+    if version != VERSION || scale != DEPTH_SCALE {
+        return Err(ctx(format!(
+            "version {version} / depth scale {scale}, expected {VERSION} / {DEPTH_SCALE}"
+        )));
+    }
+    if w == 0 || h == 0 || w > 8192 || h > 8192 || n > 10_000_000 {
+        return Err(ctx(format!("implausible header: {w}x{h}, {n} frames")));
+    }
+    let layout = Layout::new(w, h, n);
+    if file_len != layout.total {
+        return Err(ctx(format!(
+            "truncated or padded: {file_len} bytes, the header implies {}",
+            layout.total
+        )));
+    }
+    Ok(layout)
+}
+
+fn parse_table(bytes: &[u8], layout: &Layout) -> Vec<FrameInfo> {
+    (0..layout.frames)
+        .map(|i| {
+            let o = layout.table + 8 * i;
+            FrameInfo {
+                trajectory: u32::from_le_bytes(bytes[o..o + 4].try_into().unwrap()),
+                index: u16::from_le_bytes(bytes[o + 4..o + 6].try_into().unwrap()),
+                action: bytes[o + 6],
+                collided: bytes[o + 7] != 0,
+            }
+        })
+        .collect()
+}
+
+/// Reads only the header and frame table of a chunk (a few kB instead of the images).
+pub fn read_frame_table(path: &Path) -> Result<(Layout, Vec<FrameInfo>)> {
+    use std::io::Read;
+    let mut f =
+        File::open(path).with_context(|| format!("reading dataset chunk {}", path.display()))?;
+    let len = f
+        .metadata()
+        .with_context(|| format!("reading dataset chunk {}", path.display()))?
+        .len() as usize;
+    let mut head = vec![0u8; HEADER_BYTES.min(len)];
+    f.read_exact(&mut head)
+        .with_context(|| format!("reading dataset chunk {}", path.display()))?;
+    let layout = parse_header(&head, len, path)?;
+    let mut bytes = head;
+    bytes.resize(layout.rgb, 0);
+    f.read_exact(&mut bytes[HEADER_BYTES..])
+        .with_context(|| format!("reading dataset chunk {}", path.display()))?;
+    let frames = parse_table(&bytes, &layout);
+    Ok((layout, frames))
+}
+
 impl Chunk {
     /// Reads and validates a chunk; `expect_crc` (from the manifest) is checked when given.
     pub fn read(path: &Path, expect_crc: Option<u32>) -> Result<Chunk> {
         let bytes = std::fs::read(path)
             .with_context(|| format!("reading dataset chunk {}", path.display()))?;
-        let ctx = |m: String| anyhow::anyhow!("dataset chunk {}: {m}", path.display());
-        if bytes.len() < HEADER_BYTES || &bytes[..8] != MAGIC {
-            return Err(ctx(format!(
-                "not a uvonav chunk (bad magic or {} bytes)",
-                bytes.len()
-            )));
-        }
-        let word = |i: usize| {
-            u32::from_le_bytes(bytes[8 + 4 * i..12 + 4 * i].try_into().unwrap()) as usize
-        };
-        let (version, w, h, n, scale) = (word(0) as u32, word(1), word(2), word(3), word(4) as u32);
-        if version != VERSION || scale != DEPTH_SCALE {
-            return Err(ctx(format!(
-                "version {version} / depth scale {scale}, expected {VERSION} / {DEPTH_SCALE}"
-            )));
-        }
-        if w == 0 || h == 0 || w > 8192 || h > 8192 || n > 10_000_000 {
-            return Err(ctx(format!("implausible header: {w}x{h}, {n} frames")));
-        }
-        let layout = Layout::new(w, h, n);
-        if bytes.len() != layout.total {
-            return Err(ctx(format!(
-                "truncated or padded: {} bytes, the header implies {}",
-                bytes.len(),
-                layout.total
-            )));
-        }
+        let layout = parse_header(&bytes, bytes.len(), path)?;
         if let Some(c) = expect_crc {
             let got = crc32(&bytes);
             if got != c {
-                return Err(ctx(format!(
-                    "checksum {got:08x} differs from the manifest's {c:08x}"
-                )));
+                anyhow::bail!(
+                    "dataset chunk {}: checksum {got:08x} differs from the manifest's {c:08x}",
+                    path.display()
+                );
             }
         }
-        let frames = (0..n)
-            .map(|i| {
-                let o = layout.table + 8 * i;
-                FrameInfo {
-                    trajectory: u32::from_le_bytes(bytes[o..o + 4].try_into().unwrap()),
-                    index: u16::from_le_bytes(bytes[o + 4..o + 6].try_into().unwrap()),
-                    action: bytes[o + 6],
-                    collided: bytes[o + 7] != 0,
-                }
-            })
-            .collect();
+        let frames = parse_table(&bytes, &layout);
         Ok(Chunk {
             path: path.to_owned(),
             layout,

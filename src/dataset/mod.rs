@@ -3,3 +3,4 @@
 
 pub mod format;
 pub mod generate;
+pub mod stats;

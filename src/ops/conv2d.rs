@@ -1,0 +1,225 @@
+//! CPU fast path for 2-D convolution (NCHW input, OIHW weights): im2col + `gemm` matmul for the
+//! forward pass and for both gradients, wrapped as candle custom ops so autograd keeps working.
+
+use super::im2col::{col2im, im2col, inner_par, matmul, split_over_batch, threads, Elem, Geom};
+use candle_core::{bail, CpuStorage, CustomOp2, Layout, Result, Shape, Tensor};
+use rayon::prelude::*;
+
+/// y[n][o][p] = W[o][k] * col_n[k][p].
+pub(crate) fn forward<T: Elem>(g: &Geom, x: &[T], w: &[T]) -> Vec<T> {
+    let (k, p) = (g.k(), g.p());
+    let mut y = vec![T::ZERO; g.n * g.o * p];
+    let batched = split_over_batch(g.n);
+    let one = |(img, y_img): (usize, &mut [T])| {
+        let mut col = vec![T::ZERO; k * p];
+        im2col(g, &x[img * g.c * g.h * g.w..][..g.c * g.h * g.w], &mut col);
+        matmul(
+            (g.o, p, k),
+            y_img,
+            (p, 1),
+            false,
+            w,
+            (k, 1),
+            &col,
+            (p, 1),
+            inner_par(batched),
+        );
+    };
+    if batched {
+        y.par_chunks_mut(g.o * p).enumerate().for_each(one);
+    } else {
+        y.chunks_mut(g.o * p).enumerate().for_each(one);
+    }
+    y
+}
+
+/// grad_x[n] = col2im(W^T[k][o] * dY_n[o][p]).
+pub(crate) fn grad_input<T: Elem>(g: &Geom, dy: &[T], w: &[T]) -> Vec<T> {
+    let (k, p, img_len) = (g.k(), g.p(), g.c * g.h * g.w);
+    let mut dx = vec![T::ZERO; g.n * img_len];
+    let batched = split_over_batch(g.n);
+    let one = |(img, dx_img): (usize, &mut [T])| {
+        let mut dcol = vec![T::ZERO; k * p];
+        // W is [o][k] row-major, so W^T is the same buffer with row stride 1, column stride k.
+        matmul(
+            (k, p, g.o),
+            &mut dcol,
+            (p, 1),
+            false,
+            w,
+            (1, k),
+            &dy[img * g.o * p..][..g.o * p],
+            (p, 1),
+            inner_par(batched),
+        );
+        col2im(g, &dcol, dx_img);
+    };
+    if batched {
+        dx.par_chunks_mut(img_len).enumerate().for_each(one);
+    } else {
+        dx.chunks_mut(img_len).enumerate().for_each(one);
+    }
+    dx
+}
+
+/// grad_w[o][k] = sum_n dY_n[o][p] * col_n^T[p][k]; each thread sums its share of the batch into
+/// its own buffer, and the buffers are added at the end (so no locking on the shared result).
+pub(crate) fn grad_weight<T: Elem>(g: &Geom, x: &[T], dy: &[T]) -> Vec<T> {
+    let (k, p, img_len) = (g.k(), g.p(), g.c * g.h * g.w);
+    let batched = split_over_batch(g.n);
+    let chunks = if batched { threads() } else { 1 };
+    let per_chunk = g.n.div_ceil(chunks);
+    let partial = |chunk: usize| {
+        let mut dw = vec![T::ZERO; g.o * k];
+        let mut col = vec![T::ZERO; k * p];
+        for img in chunk * per_chunk..((chunk + 1) * per_chunk).min(g.n) {
+            im2col(g, &x[img * img_len..][..img_len], &mut col);
+            let dy_img = &dy[img * g.o * p..][..g.o * p];
+            // col^T is col read with row stride 1 and column stride p.
+            matmul(
+                (g.o, k, p),
+                &mut dw,
+                (k, 1),
+                img > chunk * per_chunk,
+                dy_img,
+                (p, 1),
+                &col,
+                (1, p),
+                inner_par(batched),
+            );
+        }
+        dw
+    };
+    let parts: Vec<Vec<T>> = if batched {
+        (0..chunks).into_par_iter().map(partial).collect()
+    } else {
+        vec![partial(0)]
+    };
+    let mut parts = parts.into_iter();
+    let mut dw = parts.next().unwrap_or_else(|| vec![T::ZERO; g.o * k]);
+    for part in parts {
+        for (a, b) in dw.iter_mut().zip(part) {
+            *a += b;
+        }
+    }
+    dw
+}
+
+/// The contiguous data behind a layout; the public entry makes its inputs contiguous, so anything
+/// else is a caller bug inside this module.
+fn data<'a, T: Elem>(s: &'a [T], l: &Layout, what: &str) -> Result<&'a [T]> {
+    match l.contiguous_offsets() {
+        Some((a, b)) => Ok(&s[a..b]),
+        None => bail!("fast conv2d: {what} is not contiguous"),
+    }
+}
+
+/// Runs `f` on the two inputs' f32 or f64 data; other dtypes never reach here (see `ops::conv2d`).
+fn with_data(
+    name: &str,
+    (s1, l1): (&CpuStorage, &Layout),
+    (s2, l2): (&CpuStorage, &Layout),
+    f32_fn: impl FnOnce(&[f32], &[f32]) -> Vec<f32>,
+    f64_fn: impl FnOnce(&[f64], &[f64]) -> Vec<f64>,
+) -> Result<CpuStorage> {
+    match (s1, s2) {
+        (CpuStorage::F32(a), CpuStorage::F32(b)) => Ok(CpuStorage::F32(f32_fn(
+            data(a, l1, name)?,
+            data(b, l2, name)?,
+        ))),
+        (CpuStorage::F64(a), CpuStorage::F64(b)) => Ok(CpuStorage::F64(f64_fn(
+            data(a, l1, name)?,
+            data(b, l2, name)?,
+        ))),
+        _ => bail!("{name}: only f32 or f64 inputs of one dtype are supported"),
+    }
+}
+
+/// conv2d(x, w) as a custom op whose backward is two more fast ops.
+pub(crate) struct Conv2dOp(pub Geom);
+/// grad_x from (dY, W); no backward of its own (no second-order training here).
+struct Conv2dGradInput(Geom);
+/// grad_w from (x, dY); no backward of its own.
+struct Conv2dGradWeight(Geom);
+
+impl CustomOp2 for Conv2dOp {
+    fn name(&self) -> &'static str {
+        "fast-conv2d"
+    }
+    fn cpu_fwd(
+        &self,
+        s1: &CpuStorage,
+        l1: &Layout,
+        s2: &CpuStorage,
+        l2: &Layout,
+    ) -> Result<(CpuStorage, Shape)> {
+        let g = self.0;
+        let out = with_data(
+            self.name(),
+            (s1, l1),
+            (s2, l2),
+            |x, w| forward(&g, x, w),
+            |x, w| forward(&g, x, w),
+        )?;
+        Ok((out, Shape::from((g.n, g.o, g.oh, g.ow))))
+    }
+    fn bwd(
+        &self,
+        x: &Tensor,
+        w: &Tensor,
+        _res: &Tensor,
+        dy: &Tensor,
+    ) -> Result<(Option<Tensor>, Option<Tensor>)> {
+        // The incoming gradient may be a broadcast or a transposed view; the kernels want rows.
+        let dy = dy.contiguous()?;
+        let dx = dy.apply_op2_no_bwd(w, &Conv2dGradInput(self.0))?;
+        let dw = x.apply_op2_no_bwd(&dy, &Conv2dGradWeight(self.0))?;
+        Ok((Some(dx), Some(dw)))
+    }
+}
+
+impl CustomOp2 for Conv2dGradInput {
+    fn name(&self) -> &'static str {
+        "fast-conv2d-grad-input"
+    }
+    fn cpu_fwd(
+        &self,
+        s1: &CpuStorage,
+        l1: &Layout,
+        s2: &CpuStorage,
+        l2: &Layout,
+    ) -> Result<(CpuStorage, Shape)> {
+        let g = self.0;
+        let out = with_data(
+            self.name(),
+            (s1, l1),
+            (s2, l2),
+            |dy, w| grad_input(&g, dy, w),
+            |dy, w| grad_input(&g, dy, w),
+        )?;
+        Ok((out, Shape::from((g.n, g.c, g.h, g.w))))
+    }
+}
+
+impl CustomOp2 for Conv2dGradWeight {
+    fn name(&self) -> &'static str {
+        "fast-conv2d-grad-weight"
+    }
+    fn cpu_fwd(
+        &self,
+        s1: &CpuStorage,
+        l1: &Layout,
+        s2: &CpuStorage,
+        l2: &Layout,
+    ) -> Result<(CpuStorage, Shape)> {
+        let g = self.0;
+        let out = with_data(
+            self.name(),
+            (s1, l1),
+            (s2, l2),
+            |x, dy| grad_weight(&g, x, dy),
+            |x, dy| grad_weight(&g, x, dy),
+        )?;
+        Ok((out, Shape::from((g.o, g.c, g.kh, g.kw))))
+    }
+}

@@ -1,0 +1,231 @@
+//! Tests of the fast conv2d: forward and gradients against plain candle on odd shapes, gradients
+//! against central finite differences, the switch, and the fallbacks.
+
+use super::{conv2d, conv2d_fast, conv2d_plain, fast_ops, set_fast_ops};
+use candle_core::{DType, Device, Result, Tensor, Var};
+
+/// (batch, in channels, height, width, out channels, kernel h, kernel w, stride, padding).
+type Case = (
+    usize,
+    usize,
+    usize,
+    usize,
+    usize,
+    usize,
+    usize,
+    usize,
+    usize,
+);
+
+/// Odd shapes on purpose: batch 1 (threads inside gemm) and batch >= 2 (threads across images),
+/// non-square 7x5 images, 3->5 and 8->13 channels, strides 1 and 2, padding 0 and 1, a
+/// non-square kernel and a 1x1 kernel.
+const CASES: [Case; 7] = [
+    (1, 3, 7, 5, 5, 3, 3, 1, 0),
+    (1, 3, 7, 5, 5, 3, 3, 2, 1),
+    (2, 8, 7, 5, 13, 3, 3, 1, 1),
+    (3, 8, 5, 7, 13, 3, 3, 2, 0),
+    (2, 3, 7, 5, 5, 3, 3, 2, 1),
+    (2, 3, 6, 5, 4, 2, 3, 2, 1),
+    (3, 8, 7, 5, 13, 1, 1, 1, 0),
+];
+
+/// Deterministic values in [-1, 1) (a small LCG), so failures reproduce exactly.
+fn det(dims: &[usize], seed: u64, dtype: DType) -> Result<Tensor> {
+    let count: usize = dims.iter().product();
+    let mut state = seed
+        .wrapping_mul(6364136223846793005)
+        .wrapping_add(1442695040888963407);
+    let vals: Vec<f64> = (0..count)
+        .map(|_| {
+            state = state
+                .wrapping_mul(6364136223846793005)
+                .wrapping_add(1442695040888963407);
+            ((state >> 11) as f64 / (1u64 << 53) as f64) * 2.0 - 1.0
+        })
+        .collect();
+    Tensor::from_vec(vals, dims, &Device::Cpu)?.to_dtype(dtype)
+}
+
+/// max |a - b| / max |b|: the error relative to the reference's scale.
+fn rel_err(a: &Tensor, b: &Tensor) -> Result<f64> {
+    assert_eq!(a.dims(), b.dims());
+    let a = a.to_dtype(DType::F64)?;
+    let b = b.to_dtype(DType::F64)?;
+    let diff = (&a - &b)?.abs()?.max_all()?.to_scalar::<f64>()?;
+    let scale = b.abs()?.max_all()?.to_scalar::<f64>()?.max(1e-30);
+    Ok(diff / scale)
+}
+
+fn inputs(case: Case, dtype: DType) -> Result<(Tensor, Tensor)> {
+    let (n, c, h, w, o, kh, kw, _, _) = case;
+    Ok((
+        det(&[n, c, h, w], 1, dtype)?,
+        det(&[o, c, kh, kw], 2, dtype)?,
+    ))
+}
+
+type ConvFn = fn(&Tensor, &Tensor, usize, usize) -> Result<Tensor>;
+
+/// Gradients of sum(conv(x, w) * r) for a fixed random r (so every output weighs differently),
+/// plus of plain sum(conv) whose incoming gradient is a broadcast (non-contiguous) tensor.
+fn grads(conv: ConvFn, case: Case, dtype: DType) -> Result<[Tensor; 4]> {
+    let (x, w) = inputs(case, dtype)?;
+    let (xv, wv) = (Var::from_tensor(&x)?, Var::from_tensor(&w)?);
+    let y = conv(xv.as_tensor(), wv.as_tensor(), case.7, case.8)?;
+    let r = det(y.dims(), 3, dtype)?;
+    let g = (&y * &r)?.sum_all()?.backward()?;
+    let g2 = y.sum_all()?.backward()?;
+    let get = |g: &candle_core::backprop::GradStore, v: &Var| {
+        g.get(v.as_tensor()).cloned().expect("gradient present")
+    };
+    Ok([get(&g, &xv), get(&g, &wv), get(&g2, &xv), get(&g2, &wv)])
+}
+
+#[test]
+fn fast_forward_matches_plain_candle_on_odd_shapes() -> Result<()> {
+    for (dtype, tol) in [(DType::F32, 1e-4), (DType::F64, 1e-12)] {
+        for case in CASES {
+            let (x, w) = inputs(case, dtype)?;
+            let fast = conv2d_fast(&x, &w, case.7, case.8)?;
+            let plain = conv2d_plain(&x, &w, case.7, case.8)?;
+            let err = rel_err(&fast, &plain)?;
+            assert!(err <= tol, "{dtype:?} case {case:?}: relative error {err}");
+        }
+    }
+    Ok(())
+}
+
+#[test]
+fn fast_gradients_match_plain_candle_gradients() -> Result<()> {
+    for (dtype, tol) in [(DType::F32, 1e-4), (DType::F64, 1e-12)] {
+        for case in CASES {
+            let fast = grads(conv2d_fast, case, dtype)?;
+            let plain = grads(conv2d_plain, case, dtype)?;
+            for (i, (f, p)) in fast.iter().zip(&plain).enumerate() {
+                let err = rel_err(f, p)?;
+                assert!(
+                    err <= tol,
+                    "{dtype:?} case {case:?} gradient {i}: relative error {err}"
+                );
+            }
+        }
+    }
+    Ok(())
+}
+
+/// Loss for the finite differences: sum(conv(x, w) * r) in f64.
+fn loss(x: &Tensor, w: &Tensor, r: &Tensor, stride: usize, pad: usize) -> Result<f64> {
+    (conv2d_fast(x, w, stride, pad)? * r)?
+        .sum_all()?
+        .to_scalar::<f64>()
+}
+
+/// Central differences of `loss` with respect to every entry of `x` (is_x) or `w`.
+fn finite_diff(
+    x: &Tensor,
+    w: &Tensor,
+    r: &Tensor,
+    stride: usize,
+    pad: usize,
+    is_x: bool,
+) -> Result<Tensor> {
+    let eps = 1e-5;
+    let target = if is_x { x } else { w };
+    let base: Vec<f64> = target.flatten_all()?.to_vec1()?;
+    let mut out = Vec::with_capacity(base.len());
+    for i in 0..base.len() {
+        let eval = |delta: f64| -> Result<f64> {
+            let mut v = base.clone();
+            v[i] += delta;
+            let t = Tensor::from_vec(v, target.dims(), &Device::Cpu)?;
+            if is_x {
+                loss(&t, w, r, stride, pad)
+            } else {
+                loss(x, &t, r, stride, pad)
+            }
+        };
+        out.push((eval(eps)? - eval(-eps)?) / (2.0 * eps));
+    }
+    Tensor::from_vec(out, target.dims(), &Device::Cpu)
+}
+
+#[test]
+fn fast_gradients_match_central_finite_differences() -> Result<()> {
+    // Tiny 1x2x4x3 input, 3 output channels; padded stride 1 and unpadded stride 2.
+    for (stride, pad) in [(1, 1), (2, 0)] {
+        let x = det(&[1, 2, 4, 3], 7, DType::F64)?;
+        let w = det(&[3, 2, 3, 3], 8, DType::F64)?;
+        let r = det(conv2d_fast(&x, &w, stride, pad)?.dims(), 9, DType::F64)?;
+        let (xv, wv) = (Var::from_tensor(&x)?, Var::from_tensor(&w)?);
+        let y = conv2d_fast(xv.as_tensor(), wv.as_tensor(), stride, pad)?;
+        let g = (y * &r)?.sum_all()?.backward()?;
+        let dx = g.get(xv.as_tensor()).expect("grad x");
+        let dw = g.get(wv.as_tensor()).expect("grad w");
+        // The loss is linear in each argument, so f64 central differences are exact up to rounding.
+        let ex = rel_err(dx, &finite_diff(&x, &w, &r, stride, pad, true)?)?;
+        let ew = rel_err(dw, &finite_diff(&x, &w, &r, stride, pad, false)?)?;
+        assert!(
+            ex <= 1e-6 && ew <= 1e-6,
+            "stride {stride} pad {pad}: dx err {ex}, dw err {ew}"
+        );
+        // And the f32 path agrees with the f64 differences within f32 precision.
+        let (x32, w32) = (x.to_dtype(DType::F32)?, w.to_dtype(DType::F32)?);
+        let (xv, wv) = (Var::from_tensor(&x32)?, Var::from_tensor(&w32)?);
+        let y = conv2d_fast(xv.as_tensor(), wv.as_tensor(), stride, pad)?;
+        let g = (y * r.to_dtype(DType::F32)?)?.sum_all()?.backward()?;
+        let ex = rel_err(
+            g.get(xv.as_tensor()).expect("x"),
+            &finite_diff(&x, &w, &r, stride, pad, true)?,
+        )?;
+        let ew = rel_err(
+            g.get(wv.as_tensor()).expect("w"),
+            &finite_diff(&x, &w, &r, stride, pad, false)?,
+        )?;
+        assert!(
+            ex <= 1e-2 && ew <= 1e-2,
+            "f32 stride {stride} pad {pad}: dx err {ex}, dw err {ew}"
+        );
+    }
+    Ok(())
+}
+
+#[test]
+fn non_contiguous_input_gives_the_same_result() -> Result<()> {
+    // An NHWC buffer viewed as NCHW: strided, as a permute inside a model would give.
+    let nhwc = det(&[2, 7, 5, 3], 4, DType::F32)?;
+    let x = nhwc.permute((0, 3, 1, 2))?;
+    assert!(!x.is_contiguous());
+    let w = det(&[5, 3, 3, 3], 5, DType::F32)?;
+    let err = rel_err(&conv2d_fast(&x, &w, 2, 1)?, &conv2d_plain(&x, &w, 2, 1)?)?;
+    assert!(err <= 1e-4, "relative error {err}");
+    Ok(())
+}
+
+#[test]
+fn mismatched_channels_are_an_error_not_a_panic() -> Result<()> {
+    let x = det(&[1, 3, 7, 5], 1, DType::F32)?;
+    let w = det(&[5, 4, 3, 3], 2, DType::F32)?;
+    assert!(conv2d_fast(&x, &w, 1, 1).is_err());
+    Ok(())
+}
+
+#[test]
+fn switch_defaults_on_and_off_gives_plain_candle() -> Result<()> {
+    // The only test that touches the global switch; the others call the two paths directly.
+    assert!(fast_ops(), "fast ops are on by default");
+    let (x, w) = inputs(CASES[2], DType::F32)?;
+    set_fast_ops(false);
+    let off = conv2d(&x, &w, 1, 1);
+    let was_off = !fast_ops();
+    set_fast_ops(true);
+    assert!(was_off);
+    let plain = conv2d_plain(&x, &w, 1, 1)?;
+    assert_eq!(
+        off?.flatten_all()?.to_vec1::<f32>()?,
+        plain.flatten_all()?.to_vec1::<f32>()?
+    );
+    let err = rel_err(&conv2d(&x, &w, 1, 1)?, &plain)?;
+    assert!(err <= 1e-4, "relative error {err}");
+    Ok(())
+}

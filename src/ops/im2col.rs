@@ -1,0 +1,223 @@
+//! Building blocks of the fast convolution: its sizes, the im2col unfolding and its adjoint, and
+//! a strided `gemm` call, shared by the forward pass and both gradients.
+
+use gemm::Parallelism;
+/// The sizes of one convolution; everything the kernels need besides the data.
+#[derive(Clone, Copy, Debug)]
+pub(crate) struct Geom {
+    pub n: usize,
+    pub c: usize,
+    pub h: usize,
+    pub w: usize,
+    pub o: usize,
+    pub kh: usize,
+    pub kw: usize,
+    pub stride: usize,
+    pub pad: usize,
+    pub oh: usize,
+    pub ow: usize,
+}
+
+impl Geom {
+    /// Sizes from input and weight dims; None where the conv is not valid (candle then reports it).
+    pub fn new(
+        x: (usize, usize, usize, usize),
+        w: (usize, usize, usize, usize),
+        stride: usize,
+        pad: usize,
+    ) -> Option<Geom> {
+        let (n, c, h, wd) = x;
+        let (o, wc, kh, kw) = w;
+        if wc != c || stride == 0 || h + 2 * pad < kh || wd + 2 * pad < kw {
+            return None;
+        }
+        let oh = (h + 2 * pad - kh) / stride + 1;
+        let ow = (wd + 2 * pad - kw) / stride + 1;
+        Some(Geom {
+            n,
+            c,
+            h,
+            w: wd,
+            o,
+            kh,
+            kw,
+            stride,
+            pad,
+            oh,
+            ow,
+        })
+    }
+    /// Rows of the im2col matrix (the gemm's inner dimension).
+    pub(super) fn k(&self) -> usize {
+        self.c * self.kh * self.kw
+    }
+    /// Output pixels per image (columns of the im2col matrix).
+    pub(super) fn p(&self) -> usize {
+        self.oh * self.ow
+    }
+    /// Valid output-column range [lo, hi) for kernel column `kj`: outside it the input index falls
+    /// into the zero padding. Computing the range once per row keeps the inner loops branch-free.
+    fn ox_range(&self, kj: usize) -> (usize, usize) {
+        // ix = ox*s + kj - pad must lie in [0, w).
+        let lo = if kj >= self.pad {
+            0
+        } else {
+            (self.pad - kj).div_ceil(self.stride)
+        };
+        let hi_excl = if self.w + self.pad > kj {
+            (self.w + self.pad - kj).div_ceil(self.stride)
+        } else {
+            0
+        };
+        (lo.min(self.ow), hi_excl.min(self.ow).max(lo.min(self.ow)))
+    }
+}
+
+/// The float types the fast path handles (f64 is there so tests can check in double precision).
+pub(crate) trait Elem:
+    Copy + Send + Sync + 'static + std::ops::AddAssign + std::ops::Add<Output = Self>
+{
+    const ZERO: Self;
+    const ONE: Self;
+}
+impl Elem for f32 {
+    const ZERO: f32 = 0.0;
+    const ONE: f32 = 1.0;
+}
+impl Elem for f64 {
+    const ZERO: f64 = 0.0;
+    const ONE: f64 = 1.0;
+}
+
+/// Threads to use: the rayon pool candle also uses for its matmuls.
+pub(super) fn threads() -> usize {
+    rayon::current_num_threads().max(1)
+}
+
+/// dst[m x n] (+)= lhs[m x k] * rhs[k x n], each given as (slice, row stride, column stride) so a
+/// transposed operand costs nothing. `accumulate` adds to dst instead of overwriting it.
+#[allow(clippy::too_many_arguments)]
+pub(super) fn matmul<T: Elem>(
+    (m, n, k): (usize, usize, usize),
+    dst: &mut [T],
+    (dst_rs, dst_cs): (usize, usize),
+    accumulate: bool,
+    lhs: &[T],
+    (lhs_rs, lhs_cs): (usize, usize),
+    rhs: &[T],
+    (rhs_rs, rhs_cs): (usize, usize),
+    par: Parallelism,
+) {
+    // The slices' lengths bound every index the strides can reach; check once so the unsafe call
+    // below cannot read or write out of bounds.
+    let last = |r: usize, c: usize, rs: usize, cs: usize| {
+        if r == 0 || c == 0 {
+            0
+        } else {
+            (r - 1) * rs + (c - 1) * cs + 1
+        }
+    };
+    assert!(dst.len() >= last(m, n, dst_rs, dst_cs));
+    assert!(lhs.len() >= last(m, k, lhs_rs, lhs_cs));
+    assert!(rhs.len() >= last(k, n, rhs_rs, rhs_cs));
+    // SAFETY: bounds checked above; dst does not alias lhs or rhs (distinct borrows).
+    unsafe {
+        gemm::gemm(
+            m,
+            n,
+            k,
+            dst.as_mut_ptr(),
+            dst_cs as isize,
+            dst_rs as isize,
+            accumulate,
+            lhs.as_ptr(),
+            lhs_cs as isize,
+            lhs_rs as isize,
+            rhs.as_ptr(),
+            rhs_cs as isize,
+            rhs_rs as isize,
+            // gemm computes dst = alpha*dst + beta*lhs*rhs; alpha only matters when reading dst.
+            T::ONE,
+            T::ONE,
+            false,
+            false,
+            false,
+            par,
+        )
+    }
+}
+
+/// Unfolds one image x[c][h][w] into col[k][p]: col row (c, ki, kj) holds, for every output pixel,
+/// the input value that kernel tap multiplies (zero in the padding).
+pub(super) fn im2col<T: Elem>(g: &Geom, x: &[T], col: &mut [T]) {
+    let (p, s) = (g.p(), g.stride);
+    for c in 0..g.c {
+        for ki in 0..g.kh {
+            for kj in 0..g.kw {
+                let row = ((c * g.kh + ki) * g.kw + kj) * p;
+                let (lo, hi) = g.ox_range(kj);
+                for oy in 0..g.oh {
+                    let dst = &mut col[row + oy * g.ow..row + (oy + 1) * g.ow];
+                    let iy = (oy * s + ki) as isize - g.pad as isize;
+                    if iy < 0 || iy >= g.h as isize {
+                        dst.fill(T::ZERO);
+                        continue;
+                    }
+                    let src = &x[(c * g.h + iy as usize) * g.w..][..g.w];
+                    dst[..lo].fill(T::ZERO);
+                    dst[hi..].fill(T::ZERO);
+                    if lo == hi {
+                        continue; // this tap reads only padding on this row
+                    }
+                    let ix0 = lo * s + kj - g.pad;
+                    if s == 1 {
+                        dst[lo..hi].copy_from_slice(&src[ix0..ix0 + (hi - lo)]);
+                    } else {
+                        for (i, d) in dst[lo..hi].iter_mut().enumerate() {
+                            *d = src[ix0 + i * s];
+                        }
+                    }
+                }
+            }
+        }
+    }
+}
+
+/// The adjoint of `im2col`: adds every col entry back onto the input pixel it was read from.
+pub(super) fn col2im<T: Elem>(g: &Geom, col: &[T], x: &mut [T]) {
+    let (p, s) = (g.p(), g.stride);
+    x.fill(T::ZERO);
+    for c in 0..g.c {
+        for ki in 0..g.kh {
+            for kj in 0..g.kw {
+                let row = ((c * g.kh + ki) * g.kw + kj) * p;
+                let (lo, hi) = g.ox_range(kj);
+                for oy in 0..g.oh {
+                    let iy = (oy * s + ki) as isize - g.pad as isize;
+                    if iy < 0 || iy >= g.h as isize || lo == hi {
+                        continue;
+                    }
+                    let src = &col[row + oy * g.ow..row + (oy + 1) * g.ow];
+                    let dst = &mut x[(c * g.h + iy as usize) * g.w..][..g.w];
+                    let ix0 = lo * s + kj - g.pad;
+                    for (i, v) in src[lo..hi].iter().enumerate() {
+                        dst[ix0 + i * s] += *v;
+                    }
+                }
+            }
+        }
+    }
+}
+
+/// How to spread work over the threads: across images when there are enough of them (no
+/// synchronisation inside gemm), otherwise inside each gemm.
+pub(super) fn split_over_batch(n: usize) -> bool {
+    n >= threads()
+}
+pub(super) fn inner_par(batched: bool) -> Parallelism {
+    if batched || threads() == 1 {
+        Parallelism::None
+    } else {
+        Parallelism::Rayon(threads())
+    }
+}
