@@ -16,7 +16,7 @@ struct Cli {
 
 #[derive(Subcommand)]
 enum Cmd {
-    /// Benchmarks: `render`.
+    /// Benchmarks: `render`, `conv2d`.
     Bench {
         name: String,
         /// Scene of the render benchmark.
@@ -36,7 +36,8 @@ fn main() -> Result<()> {
             seconds,
         } => match name.as_str() {
             "render" => bench_render(&scene, seconds),
-            other => bail!("unknown benchmark '{other}' (known: render)"),
+            "conv2d" => bench_conv2d(seconds),
+            other => bail!("unknown benchmark '{other}' (known: render, conv2d)"),
         },
     }
 }
@@ -115,5 +116,57 @@ fn bench_render(scene: &str, seconds: f64) -> Result<()> {
             cover as f64 / n
         );
     }
+    Ok(())
+}
+
+/// The training-speed issue's conv2d shape (16x64x32x32, 3x3, 64 -> 64, stride 1, pad 1): forward
+/// and forward + backward, uvonav's fast path against plain candle, median of timed repeats.
+fn bench_conv2d(seconds: f64) -> Result<()> {
+    use candle_core::{Device, Tensor, Var};
+    use uvonav::ops::{conv2d_fast, conv2d_plain};
+    let dev = Device::Cpu;
+    let x = Var::from_tensor(&Tensor::randn(0f32, 1.0, (16, 64, 32, 32), &dev)?)?;
+    let w = Var::from_tensor(&Tensor::randn(0f32, 0.05, (64, 64, 3, 3), &dev)?)?;
+    let flops = 2.0 * 16.0 * 64.0 * 32.0 * 32.0 * 64.0 * 9.0;
+    type Conv = fn(&Tensor, &Tensor, usize, usize) -> candle_core::Result<Tensor>;
+    let time = |f: &dyn Fn() -> Result<()>| -> Result<f64> {
+        f()?; // warm-up
+        let mut v = Vec::new();
+        let t0 = Instant::now();
+        while v.len() < 3 || (t0.elapsed().as_secs_f64() < seconds && v.len() < 50) {
+            let t = Instant::now();
+            f()?;
+            v.push(t.elapsed().as_secs_f64());
+        }
+        v.sort_by(|a, b| a.total_cmp(b));
+        Ok(v[v.len() / 2])
+    };
+    let mut rows = Vec::new();
+    for (name, conv) in [
+        ("plain candle", conv2d_plain as Conv),
+        ("uvonav fast", conv2d_fast as Conv),
+    ] {
+        let fwd = time(&|| {
+            conv(x.as_tensor(), w.as_tensor(), 1, 1)?;
+            Ok(())
+        })?;
+        let both = time(&|| {
+            let y = conv(x.as_tensor(), w.as_tensor(), 1, 1)?;
+            y.sqr()?.sum_all()?.backward()?;
+            Ok(())
+        })?;
+        println!(
+            "conv2d 3x3 64->64 16x64x32x32 {name}: forward {:.1} ms ({:.1} GFLOP/s), forward+backward {:.1} ms",
+            fwd * 1e3,
+            flops / fwd / 1e9,
+            both * 1e3
+        );
+        rows.push((fwd, both));
+    }
+    println!(
+        "fast / plain speed-up: forward {:.2}x, forward+backward {:.2}x",
+        rows[0].0 / rows[1].0,
+        rows[0].1 / rows[1].1
+    );
     Ok(())
 }
