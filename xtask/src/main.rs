@@ -25,6 +25,9 @@ enum Cmd {
         /// Seconds per resolution.
         #[arg(long, default_value_t = 5.0)]
         seconds: f64,
+        /// Also print where one thread's time goes (render: scan conversion vs shading).
+        #[arg(long)]
+        detail: bool,
     },
 }
 
@@ -44,7 +47,7 @@ fn main() -> Result<()> {
 
 /// RGB-D frames per second over random navigable poses of a scene, rendered in batches of 64
 /// (as the batched environment does) on all cores.
-fn bench_render(scene: &str, seconds: f64) -> Result<()> {
+fn bench_render(scene: &str, seconds: f64, detail: bool) -> Result<()> {
     let (split, index) = scene
         .split_once('/')
         .ok_or_else(|| anyhow::anyhow!("--scene: expected split/index"))?;
@@ -88,6 +91,9 @@ fn bench_render(scene: &str, seconds: f64) -> Result<()> {
             "render {w}x{h} rgbd: {:.0} frames/s",
             frames as f64 / t.elapsed().as_secs_f64()
         );
+        if !detail {
+            continue;
+        }
         // Where the time goes, on one thread: scan conversion vs shading.
         let mut scratch = sim::render::raster::Scratch::default();
         let (mut t_raster, mut t_shade) = (0.0, 0.0);
