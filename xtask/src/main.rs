@@ -37,8 +37,9 @@ fn main() -> Result<()> {
             name,
             scene,
             seconds,
+            detail,
         } => match name.as_str() {
-            "render" => bench_render(&scene, seconds),
+            "render" => bench_render(&scene, seconds, detail),
             "conv2d" => bench_conv2d(seconds),
             other => bail!("unknown benchmark '{other}' (known: render, conv2d)"),
         },
