@@ -86,9 +86,24 @@ pub fn encode_chunk(
     rgb: &[u8],
     depth_m: &[f32],
 ) -> Vec<u8> {
+    assert_eq!(rgb.len(), frames.len() * w * h * 3);
+    assert_eq!(depth_m.len(), frames.len() * w * h);
+    build_chunk(w, h, frames, |out_rgb, out_depth| {
+        out_rgb.copy_from_slice(rgb);
+        out_depth.copy_from_slice(depth_m);
+    })
+}
+
+/// Builds a chunk whose images `fill` writes: the RGB block in place in the chunk (frame after
+/// frame, so a renderer writes it with no extra copy) and the depth in metres, which is then
+/// quantised to the depth block.
+pub fn build_chunk(
+    w: usize,
+    h: usize,
+    frames: &[FrameInfo],
+    fill: impl FnOnce(&mut [u8], &mut [f32]),
+) -> Vec<u8> {
     let n = frames.len();
-    assert_eq!(rgb.len(), n * w * h * 3);
-    assert_eq!(depth_m.len(), n * w * h);
     let l = Layout::new(w, h, n);
     let mut out = vec![0u8; l.total];
     out[..8].copy_from_slice(MAGIC);
@@ -105,8 +120,9 @@ pub fn encode_chunk(
         out[o + 6] = f.action;
         out[o + 7] = f.collided as u8;
     }
-    out[l.rgb..l.rgb + rgb.len()].copy_from_slice(rgb);
-    for (dst, d) in out[l.depth..].chunks_exact_mut(2).zip(depth_m) {
+    let mut depth_m = vec![0f32; n * w * h];
+    fill(&mut out[l.rgb..l.rgb + n * w * h * 3], &mut depth_m);
+    for (dst, d) in out[l.depth..].chunks_exact_mut(2).zip(&depth_m) {
         let mm = (d * DEPTH_SCALE as f32).round().clamp(0.0, u16::MAX as f32) as u16;
         dst.copy_from_slice(&mm.to_le_bytes());
     }

@@ -11,7 +11,7 @@ use sim::agent::{Action, AgentState};
 use sim::env::{move_agent, EnvConfig, SceneAssets};
 use sim::nav::{GeodesicField, ShortestPathFollower};
 use sim::noise::actuation::ActuationNoise;
-use sim::render::{raster::Scratch, CameraSpec};
+use sim::render::{raster::with_scratch, CameraSpec};
 use sim::rng::Rng;
 use std::path::{Path, PathBuf};
 use std::sync::Arc;
@@ -243,15 +243,14 @@ fn write_chunk(
         }
     }
     let n = frames.len();
-    let mut rgb = vec![0u8; n * w * h * 3];
-    let mut depth = vec![0f32; n * w * h];
-    rgb.par_chunks_mut(w * h * 3)
-        .zip(depth.par_chunks_mut(w * h))
-        .zip(jobs.par_iter())
-        .for_each_init(Scratch::default, |s, ((rgb, d), (scene, pose))| {
-            scenes[*scene].renderer.render_into(cam, pose, s, rgb, d)
-        });
-    let bytes = format::encode_chunk(w, h, &frames, &rgb, &depth);
+    let bytes = format::build_chunk(w, h, &frames, |rgb, depth| {
+        rgb.par_chunks_mut(w * h * 3)
+            .zip(depth.par_chunks_mut(w * h))
+            .zip(jobs.par_iter())
+            .for_each(|((rgb, d), (scene, pose))| {
+                with_scratch(|s| scenes[*scene].renderer.render_into(cam, pose, s, rgb, d))
+            })
+    });
     let pose_bytes = format::encode_poses(&poses);
     let (file, poses_file) = chunk_name(c);
     let entry = ChunkEntry {

@@ -5,37 +5,14 @@ use crate::collision::{AgentBody, CollisionWorld};
 use crate::scene::{Material, Mesh, Scene};
 use glam::Vec3;
 
-/// A closed box (12 triangles, outward faces) spanning `min`..`max`.
+/// A closed box (outward faces) spanning `min`..`max`: the scenes' own box builder.
 pub fn box_mesh(min: Vec3, max: Vec3) -> Mesh {
-    let c = |i: usize| {
-        Vec3::new(
-            if i & 1 == 0 { min.x } else { max.x },
-            if i & 2 == 0 { min.y } else { max.y },
-            if i & 4 == 0 { min.z } else { max.z },
-        )
-    };
-    let positions = (0..8).map(c).collect();
-    // Each face as a quad of corner ids, counter-clockwise seen from outside.
-    let faces = [
-        [0, 4, 6, 2],
-        [1, 3, 7, 5],
-        [0, 1, 5, 4],
-        [2, 6, 7, 3],
-        [0, 2, 3, 1],
-        [4, 5, 7, 6],
-    ];
-    let mut indices = Vec::new();
-    for f in faces {
-        indices.push([f[0], f[1], f[2]]);
-        indices.push([f[0], f[2], f[3]]);
-    }
-    Mesh {
+    let mut m = Mesh {
         name: "box".into(),
-        positions,
-        uvs: Vec::new(),
-        indices,
-        material: 0,
-    }
+        ..Default::default()
+    };
+    crate::scene::furniture::push_box(&mut m, min, max, 1.0);
+    m
 }
 
 /// A horizontal quad at height `y` over `x0..x1` x `z0..z1`, facing up or down.

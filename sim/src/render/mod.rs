@@ -195,8 +195,7 @@ impl Renderer {
             rgb: vec![0; w * h * 3],
             depth_m: vec![0.0; w * h],
         };
-        let mut scratch = raster::Scratch::default();
-        self.render_into(cam, pose, &mut scratch, &mut f.rgb, &mut f.depth_m);
+        raster::with_scratch(|s| self.render_into(cam, pose, s, &mut f.rgb, &mut f.depth_m));
         f
     }
 

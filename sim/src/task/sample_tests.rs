@@ -10,36 +10,6 @@ use std::sync::OnceLock;
 
 const SCENE: &str = "test/two_rooms";
 
-/// An axis-aligned box as 12 triangles.
-fn cuboid(name: &str, min: Vec3, max: Vec3) -> Mesh {
-    let c = |i: usize| {
-        Vec3::new(
-            [min.x, max.x][i & 1],
-            [min.y, max.y][(i >> 1) & 1],
-            [min.z, max.z][i >> 2],
-        )
-    };
-    let faces = [
-        [0, 2, 3, 1],
-        [4, 5, 7, 6],
-        [0, 1, 5, 4],
-        [2, 6, 7, 3],
-        [0, 4, 6, 2],
-        [1, 3, 7, 5],
-    ];
-    let indices = faces
-        .iter()
-        .flat_map(|f| [[f[0], f[1], f[2]], [f[0], f[2], f[3]]])
-        .collect();
-    Mesh {
-        name: name.into(),
-        positions: (0..8).map(c).collect(),
-        uvs: vec![],
-        indices,
-        material: 0,
-    }
-}
-
 fn scene(name: &str, floor_max_x: f32, floor_max_z: f32, walls: &[(Vec3, Vec3)]) -> Scene {
     let floor = Mesh {
         name: "floor".into(),
@@ -54,7 +24,10 @@ fn scene(name: &str, floor_max_x: f32, floor_max_z: f32, walls: &[(Vec3, Vec3)])
         material: 0,
     };
     let mut meshes = vec![floor];
-    meshes.extend(walls.iter().map(|(a, b)| cuboid("wall", *a, *b)));
+    meshes.extend(walls.iter().map(|(a, b)| Mesh {
+        name: "wall".into(),
+        ..crate::nav::test_scenes::box_mesh(*a, *b)
+    }));
     let materials = vec![Material {
         name: "grey".into(),
         base_color: [0.5; 3],
