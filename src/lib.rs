@@ -7,3 +7,4 @@ pub mod ops;
 pub mod progress;
 pub mod scenes;
 pub mod viz;
+pub mod vo;

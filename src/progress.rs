@@ -8,6 +8,8 @@ pub struct Progress {
     total: usize,
     start: Instant,
     last: Instant,
+    /// Shown after the counts (e.g. the current loss).
+    message: String,
 }
 
 impl Progress {
@@ -18,7 +20,13 @@ impl Progress {
             total,
             start: now,
             last: now - Duration::from_secs(1),
+            message: String::new(),
         }
+    }
+
+    /// Replaces the text shown after the counts from the next redraw on.
+    pub fn set_message(&mut self, m: impl Into<String>) {
+        self.message = m.into();
     }
 
     pub fn update(&mut self, done: usize) {
@@ -39,7 +47,7 @@ impl Progress {
             .unwrap_or(width)
             .min(width);
         eprint!(
-            "\r[{}{}] {done}/{} {} | {rate:.1}/s | elapsed {} | eta {}   ",
+            "\r[{}{}] {done}/{} {} | {rate:.1}/s | elapsed {} | eta {}{}   ",
             "#".repeat(filled),
             "-".repeat(width - filled),
             self.total,
@@ -49,6 +57,11 @@ impl Progress {
                 hms(eta)
             } else {
                 "?".into()
+            },
+            if self.message.is_empty() {
+                String::new()
+            } else {
+                format!(" | {}", self.message)
             }
         );
         std::io::stderr().flush().ok();

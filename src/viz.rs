@@ -169,3 +169,143 @@ impl TopDown {
         save(&self.img, path)
     }
 }
+
+/// 3x5 pixel glyphs for axis labels: digits, '.', '-', 'e' (rows top to bottom, 3 bits each).
+fn glyph(c: char) -> Option<[u8; 5]> {
+    Some(match c {
+        '0' => [7, 5, 5, 5, 7],
+        '1' => [2, 6, 2, 2, 7],
+        '2' => [7, 1, 7, 4, 7],
+        '3' => [7, 1, 7, 1, 7],
+        '4' => [5, 5, 7, 1, 1],
+        '5' => [7, 4, 7, 1, 7],
+        '6' => [7, 4, 7, 5, 7],
+        '7' => [7, 1, 1, 1, 1],
+        '8' => [7, 5, 7, 5, 7],
+        '9' => [7, 5, 7, 1, 7],
+        '.' => [0, 0, 0, 0, 2],
+        '-' => [0, 0, 7, 0, 0],
+        'e' => [0, 7, 7, 4, 7],
+        _ => return None,
+    })
+}
+
+/// Draws `text` with its top-left at (x, y), each glyph pixel `scale` pixels wide.
+pub fn draw_text(img: &mut RgbImage, x: i64, y: i64, text: &str, scale: i64, c: [u8; 3]) {
+    for (k, ch) in text.chars().enumerate() {
+        let Some(g) = glyph(ch) else { continue };
+        for (row, bits) in g.iter().enumerate() {
+            for col in 0..3 {
+                if bits & (4 >> col) == 0 {
+                    continue;
+                }
+                for dy in 0..scale {
+                    for dx in 0..scale {
+                        let px = x + (k as i64 * 4 + col) * scale + dx;
+                        let py = y + row as i64 * scale + dy;
+                        if px >= 0
+                            && py >= 0
+                            && (px as u32) < img.width()
+                            && (py as u32) < img.height()
+                        {
+                            img.put_pixel(px as u32, py as u32, Rgb(c));
+                        }
+                    }
+                }
+            }
+        }
+    }
+}
+
+fn line(img: &mut RgbImage, (x0, y0): (f32, f32), (x1, y1): (f32, f32), c: [u8; 3]) {
+    let n = ((x1 - x0).abs().max((y1 - y0).abs()).ceil() as usize).clamp(1, 10_000);
+    for i in 0..=n {
+        let t = i as f32 / n as f32;
+        let (x, y) = (x0 + t * (x1 - x0), y0 + t * (y1 - y0));
+        if x >= 0.0 && y >= 0.0 && (x as u32) < img.width() && (y as u32) < img.height() {
+            img.put_pixel(x as u32, y as u32, Rgb(c));
+        }
+    }
+}
+
+/// A training curve: the raw points in light blue, their running mean (window 1/50 of the run)
+/// in dark blue, a log-scaled y axis when the values span more than a factor 20, and the axis
+/// ranges written at the corners (x: first and last step; y: bottom and top values).
+pub fn plot_curve(pts: &[(f32, f32)], w: u32, h: u32, path: &Path) -> Result<()> {
+    let mut img = RgbImage::from_pixel(w, h, Rgb([255, 255, 255]));
+    let pts: Vec<(f32, f32)> = pts
+        .iter()
+        .copied()
+        .filter(|p| p.0.is_finite() && p.1.is_finite())
+        .collect();
+    let (ml, mr, mt, mb) = (60.0, 20.0, 20.0, 30.0);
+    let (pw, ph) = (w as f32 - ml - mr, h as f32 - mt - mb);
+    for k in 0..=4 {
+        let y = mt + ph * k as f32 / 4.0;
+        line(&mut img, (ml, y), (ml + pw, y), [225, 225, 225]);
+    }
+    line(&mut img, (ml, mt), (ml, mt + ph), [0, 0, 0]);
+    line(&mut img, (ml, mt + ph), (ml + pw, mt + ph), [0, 0, 0]);
+    if pts.len() >= 2 {
+        let (x0, x1) = (pts[0].0, pts[pts.len() - 1].0.max(pts[0].0 + 1.0));
+        let lo = pts.iter().map(|p| p.1).fold(f32::INFINITY, f32::min);
+        let hi = pts
+            .iter()
+            .map(|p| p.1)
+            .fold(f32::NEG_INFINITY, f32::max)
+            .max(lo + 1e-9);
+        let log = lo > 0.0 && hi / lo > 20.0;
+        let f = |v: f32| if log { v.ln() } else { v };
+        let (flo, fhi) = (f(lo), f(hi));
+        let to_px = |(x, y): (f32, f32)| {
+            (
+                ml + pw * (x - x0) / (x1 - x0),
+                mt + ph * (1.0 - (f(y) - flo) / (fhi - flo)),
+            )
+        };
+        for p in pts.windows(2) {
+            line(&mut img, to_px(p[0]), to_px(p[1]), [170, 200, 240]);
+        }
+        let win = (pts.len() / 50).max(1);
+        let mut acc = 0.0f64;
+        let mut mean = Vec::with_capacity(pts.len());
+        for (i, p) in pts.iter().enumerate() {
+            acc += p.1 as f64;
+            if i >= win {
+                acc -= pts[i - win].1 as f64;
+            }
+            mean.push((p.0, (acc / (i + 1).min(win) as f64) as f32));
+        }
+        for p in mean.windows(2) {
+            line(&mut img, to_px(p[0]), to_px(p[1]), [20, 60, 160]);
+        }
+        let black = [0, 0, 0];
+        draw_text(&mut img, 2, mt as i64, &format!("{hi:.3e}"), 2, black);
+        draw_text(
+            &mut img,
+            2,
+            (mt + ph) as i64 - 10,
+            &format!("{lo:.3e}"),
+            2,
+            black,
+        );
+        draw_text(
+            &mut img,
+            ml as i64,
+            (mt + ph) as i64 + 8,
+            &format!("{x0}"),
+            2,
+            black,
+        );
+        let end = format!("{x1}");
+        draw_text(
+            &mut img,
+            (ml + pw) as i64 - 8 * end.len() as i64,
+            (mt + ph) as i64 + 8,
+            &end,
+            2,
+            black,
+        );
+    }
+    save(&img, path)
+}

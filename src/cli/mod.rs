@@ -3,9 +3,11 @@
 
 mod dataset;
 mod episodes;
+mod eval_vo;
 mod gen_dataset;
 mod render;
 mod scene;
+mod train_vo;
 
 use anyhow::Result;
 use clap::{Parser, Subcommand};
@@ -33,6 +35,10 @@ enum Command {
     Dataset(dataset::Args),
     /// Inspect or export scenes.
     Scene(scene::Args),
+    /// Stage I: train the visual odometry (CP-Net) without pose labels, from a TOML config.
+    TrainVo(train_vo::Args),
+    /// Stage I: per-step errors, drift, TUM trajectories and a picture of trained VO weights.
+    EvalVo(eval_vo::Args),
 }
 
 pub fn run() -> Result<()> {
@@ -42,6 +48,8 @@ pub fn run() -> Result<()> {
         Command::GenEpisodes(a) => episodes::run(a),
         Command::Dataset(a) => dataset::run(a),
         Command::Scene(a) => scene::run(a),
+        Command::TrainVo(a) => train_vo::run(a),
+        Command::EvalVo(a) => eval_vo::run(a),
     }
 }
 

@@ -271,6 +271,15 @@ impl Chunk {
         &self.bytes[self.layout.rgb + i * n..][..n]
     }
 
+    /// Depth of frame `i` as stored: 1/DEPTH_SCALE metres (0 = no reading).
+    pub fn depth_mm(&self, i: usize) -> Vec<u16> {
+        let n = self.layout.width * self.layout.height;
+        self.bytes[self.layout.depth + 2 * i * n..][..2 * n]
+            .chunks_exact(2)
+            .map(|b| u16::from_le_bytes([b[0], b[1]]))
+            .collect()
+    }
+
     /// Depth of frame `i` in metres.
     pub fn depth_m(&self, i: usize) -> Vec<f32> {
         let n = self.layout.width * self.layout.height;

@@ -4,7 +4,17 @@
 mod conv2d;
 #[cfg(test)]
 mod conv2d_tests;
+mod eltwise;
+mod group_norm;
 mod im2col;
+#[cfg(test)]
+mod norm_pool_tests;
+mod pool;
+mod softmax;
+mod warp;
+
+pub use softmax::{softmax_expectation, softmax_expectation_fast, softmax_expectation_plain};
+pub use warp::{bilinear_sample, bilinear_sample_fast, bilinear_sample_plain, inside_mask};
 
 use candle_core::{DType, Result, Tensor};
 use std::sync::atomic::{AtomicBool, Ordering};
@@ -12,6 +22,55 @@ use std::sync::atomic::{AtomicBool, Ordering};
 /// On by default: the fast ops are checked against plain candle in the tests, and plain candle
 /// stays one call away for comparison or if a fast op is ever suspected.
 static FAST_OPS: AtomicBool = AtomicBool::new(true);
+
+/// One call of a dispatched op, as the benchmark replays it (shapes only).
+#[derive(Clone, Debug, PartialEq)]
+pub enum OpCall {
+    Conv2d {
+        x: Vec<usize>,
+        w: Vec<usize>,
+        stride: usize,
+        pad: usize,
+    },
+    GroupNorm {
+        x: Vec<usize>,
+        groups: usize,
+        relu: bool,
+    },
+    MaxPool {
+        x: Vec<usize>,
+        kernel: usize,
+        stride: usize,
+        pad: usize,
+    },
+    AddRelu {
+        x: Vec<usize>,
+    },
+    Sample {
+        src: Vec<usize>,
+        points: usize,
+    },
+}
+
+thread_local! {
+    static RECORD: std::cell::RefCell<Option<Vec<OpCall>>> = const { std::cell::RefCell::new(None) };
+}
+
+/// Runs `f` and returns the op calls it made on this thread (for `cargo xtask bench train-step`).
+pub fn record_calls<T>(f: impl FnOnce() -> T) -> (T, Vec<OpCall>) {
+    RECORD.with(|r| *r.borrow_mut() = Some(Vec::new()));
+    let out = f();
+    let calls = RECORD.with(|r| r.borrow_mut().take()).unwrap_or_default();
+    (out, calls)
+}
+
+fn note(c: impl FnOnce() -> OpCall) {
+    RECORD.with(|r| {
+        if let Some(v) = r.borrow_mut().as_mut() {
+            v.push(c());
+        }
+    });
+}
 
 /// Chooses the fast CPU ops (true) or plain candle (false) for every op in this module.
 pub fn set_fast_ops(on: bool) {
@@ -27,6 +86,12 @@ pub fn fast_ops() -> bool {
 /// result and gradients as `x.conv2d(w, padding, stride, 1, 1)`. Uses the fast path when
 /// `fast_ops()` is on and the inputs are f32/f64 on the CPU; anything else goes to plain candle.
 pub fn conv2d(x: &Tensor, w: &Tensor, stride: usize, padding: usize) -> Result<Tensor> {
+    note(|| OpCall::Conv2d {
+        x: x.dims().to_vec(),
+        w: w.dims().to_vec(),
+        stride,
+        pad: padding,
+    });
     if fast_ops() {
         conv2d_fast(x, w, stride, padding)
     } else {
@@ -35,7 +100,29 @@ pub fn conv2d(x: &Tensor, w: &Tensor, stride: usize, padding: usize) -> Result<T
 }
 
 /// Plain candle convolution (what `conv2d` does with the switch off).
+///
+/// candle's conv2d backward (a transposed convolution) returns a gradient one row or column short
+/// when the strided windows leave input rows unused at the far edge, e.g. a 3x3 stride-2 conv on
+/// an even size. So when they do, the padded input is cut to exactly the rows and columns the
+/// windows cover first (pad + narrow, both differentiable); the result is the same.
 pub fn conv2d_plain(x: &Tensor, w: &Tensor, stride: usize, padding: usize) -> Result<Tensor> {
+    if let (Ok((_, _, h, wd)), Ok((_, _, kh, kw))) = (x.dims4(), w.dims4()) {
+        let (hp, wp) = (h + 2 * padding, wd + 2 * padding);
+        if stride > 1
+            && hp >= kh
+            && wp >= kw
+            && ((hp - kh) % stride != 0 || (wp - kw) % stride != 0)
+        {
+            let used_h = (hp - kh) / stride * stride + kh;
+            let used_w = (wp - kw) / stride * stride + kw;
+            let xp = x
+                .pad_with_zeros(2, padding, padding)?
+                .pad_with_zeros(3, padding, padding)?
+                .narrow(2, 0, used_h)?
+                .narrow(3, 0, used_w)?;
+            return xp.conv2d(w, 0, stride, 1, 1);
+        }
+    }
     x.conv2d(w, padding, stride, 1, 1)
 }
 
@@ -55,4 +142,103 @@ pub fn conv2d_fast(x: &Tensor, w: &Tensor, stride: usize, padding: usize) -> Res
         }
         _ => conv2d_plain(x, w, stride, padding),
     }
+}
+
+/// Group normalisation of `x` (N, C, H, W) over `groups` groups of C/groups channels, with
+/// per-channel `gamma` and `beta` of shape (C,): torch's GroupNorm (biased variance), then ReLU
+/// when `relu`. Fast fused op for f32/f64 on the CPU when `fast_ops()` is on, else plain candle.
+pub fn group_norm(
+    x: &Tensor,
+    groups: usize,
+    gamma: &Tensor,
+    beta: &Tensor,
+    eps: f64,
+    relu: bool,
+) -> Result<Tensor> {
+    note(|| OpCall::GroupNorm {
+        x: x.dims().to_vec(),
+        groups,
+        relu,
+    });
+    if fast_ops() {
+        group_norm_fast(x, groups, gamma, beta, eps, relu)
+    } else {
+        group_norm_plain(x, groups, gamma, beta, eps, relu)
+    }
+}
+
+/// Plain candle group norm (+ relu), what `group_norm` does with the switch off.
+pub fn group_norm_plain(
+    x: &Tensor,
+    groups: usize,
+    gamma: &Tensor,
+    beta: &Tensor,
+    eps: f64,
+    relu: bool,
+) -> Result<Tensor> {
+    group_norm::plain(x, groups, gamma, beta, eps, relu)
+}
+
+/// The fused group norm regardless of the switch; falls back to plain candle where it does not
+/// apply (other dtypes or devices, gamma/beta not of shape (C,), C not divisible by groups).
+pub fn group_norm_fast(
+    x: &Tensor,
+    groups: usize,
+    gamma: &Tensor,
+    beta: &Tensor,
+    eps: f64,
+    relu: bool,
+) -> Result<Tensor> {
+    group_norm::fast(x, groups, gamma, beta, eps, relu)
+}
+
+/// Max pooling of `x` (N, C, H, W) like torch's MaxPool2d(kernel, stride, padding=pad): padding
+/// acts as -inf, output size floor((H + 2 pad - kernel) / stride) + 1. Unlike candle's own
+/// max_pool2d it has a backward pass for every stride and padding.
+pub fn max_pool2d(x: &Tensor, kernel: usize, stride: usize, pad: usize) -> Result<Tensor> {
+    note(|| OpCall::MaxPool {
+        x: x.dims().to_vec(),
+        kernel,
+        stride,
+        pad,
+    });
+    if fast_ops() {
+        max_pool2d_fast(x, kernel, stride, pad)
+    } else {
+        max_pool2d_plain(x, kernel, stride, pad)
+    }
+}
+
+/// Plain candle max pooling (a differentiable composition; ties split the gradient).
+pub fn max_pool2d_plain(x: &Tensor, kernel: usize, stride: usize, pad: usize) -> Result<Tensor> {
+    pool::plain(x, kernel, stride, pad)
+}
+
+/// The fast max pooling regardless of the switch (gradient to the first maximum of a window);
+/// falls back to plain candle where it does not apply.
+pub fn max_pool2d_fast(x: &Tensor, kernel: usize, stride: usize, pad: usize) -> Result<Tensor> {
+    pool::fast(x, kernel, stride, pad)
+}
+
+/// relu(a + b) for two tensors of the same shape (the residual join).
+pub fn add_relu(a: &Tensor, b: &Tensor) -> Result<Tensor> {
+    note(|| OpCall::AddRelu {
+        x: a.dims().to_vec(),
+    });
+    if fast_ops() {
+        add_relu_fast(a, b)
+    } else {
+        add_relu_plain(a, b)
+    }
+}
+
+/// Plain candle relu(a + b).
+pub fn add_relu_plain(a: &Tensor, b: &Tensor) -> Result<Tensor> {
+    eltwise::add_relu_plain(a, b)
+}
+
+/// The fused relu(a + b) regardless of the switch; falls back to plain candle where it does not
+/// apply (shapes differ, other dtypes or devices).
+pub fn add_relu_fast(a: &Tensor, b: &Tensor) -> Result<Tensor> {
+    eltwise::add_relu_fast(a, b)
 }

@@ -8,6 +8,8 @@ use sim::rng::Rng;
 use sim::scene::apartment::{split_scene, Split};
 use std::time::Instant;
 
+mod train_step;
+
 #[derive(Parser)]
 struct Cli {
     #[command(subcommand)]
@@ -16,9 +18,28 @@ struct Cli {
 
 #[derive(Subcommand)]
 enum Cmd {
-    /// Benchmarks: `render`, `conv2d`.
+    /// The paper's Table III on our val set: trains every config in configs/table3 (resumable)
+    /// with the release `uvonav`, evaluates each with eval-vo and prints a markdown table.
+    Table3 {
+        /// Test-time refinement iterations passed to eval-vo (0: the networks alone).
+        #[arg(long, default_value_t = 0)]
+        refine: usize,
+    },
+    /// Benchmarks: `render`, `conv2d`, `train-step`.
     Bench {
         name: String,
+        /// train-step: frame size (square).
+        #[arg(long, default_value_t = 64)]
+        res: usize,
+        /// train-step: ResNet18 base width.
+        #[arg(long, default_value_t = 32)]
+        width: usize,
+        /// train-step: triples per step.
+        #[arg(long, default_value_t = 16)]
+        batch: usize,
+        /// train-step: use plain candle ops instead of the fast kernels.
+        #[arg(long)]
+        plain: bool,
         /// Scene of the render benchmark.
         #[arg(long, default_value = "val/0")]
         scene: String,
@@ -33,15 +54,21 @@ enum Cmd {
 
 fn main() -> Result<()> {
     match Cli::parse().cmd {
+        Cmd::Table3 { refine } => table3(refine),
         Cmd::Bench {
             name,
+            res,
+            width,
+            batch,
+            plain,
             scene,
             seconds,
             detail,
         } => match name.as_str() {
             "render" => bench_render(&scene, seconds, detail),
             "conv2d" => bench_conv2d(seconds),
-            other => bail!("unknown benchmark '{other}' (known: render, conv2d)"),
+            "train-step" => train_step::bench(res, width, batch, plain, seconds),
+            other => bail!("unknown benchmark '{other}' (known: render, conv2d, train-step)"),
         },
     }
 }
@@ -175,5 +202,67 @@ fn bench_conv2d(seconds: f64) -> Result<()> {
         rows[0].0 / rows[1].0,
         rows[0].1 / rows[1].1
     );
+    Ok(())
+}
+
+/// Runs `target/release/uvonav` with `args`, streaming its stderr; returns its stdout.
+fn uvonav(args: &[&str]) -> Result<String> {
+    let exe = std::path::Path::new(env!("CARGO_MANIFEST_DIR")).join("../target/release/uvonav");
+    let out = std::process::Command::new(&exe)
+        .args(args)
+        .stderr(std::process::Stdio::inherit())
+        .output()
+        .map_err(|e| {
+            anyhow::anyhow!(
+                "running {} (build it with cargo build --release): {e}",
+                exe.display()
+            )
+        })?;
+    if !out.status.success() {
+        bail!("uvonav {args:?} failed ({})", out.status);
+    }
+    Ok(String::from_utf8_lossy(&out.stdout).into_owned())
+}
+
+fn table3(refine: usize) -> Result<()> {
+    let mut cfgs: Vec<_> = std::fs::read_dir("configs/table3")?
+        .map(|e| e.map(|e| e.path()))
+        .collect::<std::io::Result<_>>()?;
+    cfgs.sort();
+    let mut rows = Vec::new();
+    for c in &cfgs {
+        let name = c.file_stem().unwrap().to_string_lossy().to_string();
+        let c = c.to_string_lossy().to_string();
+        uvonav(&["train-vo", "--config", &c, "--quiet"])?;
+        let run = format!("runs/table3/{name}");
+        let out = uvonav(&[
+            "eval-vo",
+            "--weights",
+            &format!("{run}/model.safetensors"),
+            "--out",
+            &format!("{run}/eval"),
+            "--refine",
+            &refine.to_string(),
+            "--quiet",
+        ])?;
+        let line = |prefix: &str| {
+            out.lines()
+                .find(|l| l.starts_with(prefix))
+                .unwrap_or("")
+                .to_string()
+        };
+        println!("{name}: {}", line("vo per-step MAE:"));
+        rows.push((name, line("vo per-step MAE:"), line("vo per-step std:")));
+    }
+    println!("| config | per-step MAE | std |");
+    println!("|---|---|---|");
+    for (n, m, s) in rows {
+        let strip = |l: &str, p: &str| l.trim_start_matches(p).trim().to_string();
+        println!(
+            "| {n} | {} | {} |",
+            strip(&m, "vo per-step MAE:"),
+            strip(&s, "vo per-step std:")
+        );
+    }
     Ok(())
 }

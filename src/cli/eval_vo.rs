@@ -1,0 +1,134 @@
+//! `uvonav eval-vo`: the VO's per-step errors and drift on validation trajectories (see
+//! `uvonav::vo::eval`). With no arguments: the shipped CPU-profile weights on the val split,
+//! whose trajectories are generated deterministically and cached under `datasets/` when missing.
+
+use crate::dataset::generate::{generate, GenConfig, Shard};
+use crate::vo::config::VoConfig;
+use crate::vo::data::VoData;
+use crate::vo::eval::{evaluate, EvalOptions, WeightsMeta};
+use crate::vo::train::load_net;
+use anyhow::{Context, Result};
+use candle_core::Device;
+use clap::Parser;
+use sim::scene::apartment::{split_scene, Split};
+use std::path::PathBuf;
+
+#[derive(Parser)]
+pub struct Args {
+    /// Trained weights (safetensors); `config.toml` and `meta.json` must sit beside them.
+    #[arg(long, default_value = "assets/vo/cpu/model.safetensors")]
+    weights: PathBuf,
+    /// Evaluation dataset (default: the val split at the weights' resolution, generated when missing).
+    #[arg(long)]
+    dataset: Option<PathBuf>,
+    /// Steps of the generated val dataset.
+    #[arg(long, default_value_t = 4000)]
+    val_steps: usize,
+    /// Folder for the TUM trajectories, the picture and report.json.
+    #[arg(long, default_value = "out/eval-vo")]
+    out: PathBuf,
+    /// Test-time refinement iterations per step on the reprojection loss (0: the network alone).
+    #[arg(long, default_value_t = 0)]
+    refine: usize,
+    #[arg(long, default_value_t = 64)]
+    batch: usize,
+    #[arg(long)]
+    quiet: bool,
+}
+
+pub fn run(a: Args) -> Result<()> {
+    let dir = a
+        .weights
+        .parent()
+        .map(PathBuf::from)
+        .unwrap_or_else(|| PathBuf::from("."));
+    anyhow::ensure!(
+        a.weights.exists(),
+        "VO weights {} not found (train them with `uvonav train-vo`, or pass --weights)",
+        a.weights.display()
+    );
+    let cfg = VoConfig::load(&dir.join("config.toml"))?;
+    let meta = WeightsMeta::load(&dir.join("meta.json"))?;
+    let ds = match a.dataset {
+        Some(d) => d,
+        None => {
+            let d = PathBuf::from(format!(
+                "datasets/vo-val-long-{}x{}-s0-{}",
+                meta.width, meta.height, a.val_steps
+            ));
+            if !d.join("manifest.json").exists() {
+                // Longer trajectories than training's, so drift over a path is measurable.
+                let g = GenConfig {
+                    steps: a.val_steps,
+                    seed: 0,
+                    split: "val".into(),
+                    width: meta.width,
+                    height: meta.height,
+                    hfov_deg: meta.hfov_deg,
+                    min_len: 20,
+                    max_len: 60,
+                    ..Default::default()
+                };
+                eprintln!(
+                    "eval-vo: generating the val trajectories into {}",
+                    d.display()
+                );
+                generate(
+                    &d,
+                    &g,
+                    Shard { index: 0, count: 1 },
+                    |i| Ok(split_scene(Split::Val, i)?),
+                    Split::Val.scene_count(),
+                )?;
+            }
+            d
+        }
+    };
+    let data = VoData::load(&ds, true, None)?;
+    anyhow::ensure!(
+        data.width == meta.width && data.height == meta.height,
+        "dataset {} is {}x{}, the weights were trained at {}x{}",
+        ds.display(),
+        data.width,
+        data.height,
+        meta.width,
+        meta.height
+    );
+    let (_vm, net) = load_net(&cfg.model, &a.weights, &Device::Cpu)?;
+    let report = evaluate(
+        &net,
+        &cfg,
+        &data,
+        &EvalOptions {
+            batch: a.batch,
+            refine_iters: a.refine,
+            out: Some(a.out.clone()),
+            quiet: a.quiet,
+            ..Default::default()
+        },
+    )?;
+    let lines = report.lines();
+    for l in &lines {
+        println!("{l}");
+    }
+    std::fs::create_dir_all(&a.out)?;
+    let json = serde_json::json!({
+        "weights": a.weights.display().to_string(),
+        "dataset": ds.display().to_string(),
+        "refine_iters": a.refine,
+        "lines": lines,
+        "translation_cm": {"mean": report.translation_cm.mean, "std": report.translation_cm.std},
+        "rotation_rad": {"mean": report.rotation_rad.mean, "std": report.rotation_rad.std},
+        "ate_m": report.ate_m, "ate_aligned_m": report.ate_aligned_m,
+        "rpe_translation_m": report.rpe_translation_m, "rpe_rotation_rad": report.rpe_rotation_rad,
+    });
+    let p = a.out.join("report.json");
+    std::fs::write(&p, serde_json::to_string_pretty(&json)?)
+        .with_context(|| format!("writing {}", p.display()))?;
+    println!(
+        "eval-vo: TUM trajectories in {}, picture {}",
+        a.out.join("tum").display(),
+        a.out.join("trajectories.png").display()
+    );
+    Ok(())
+}

@@ -1,0 +1,229 @@
+//! The fused residual join relu(a + b) as a custom op, and the small pieces the group-norm and
+//! pooling fast paths share with it: the float trait, input access and the parallel grain.
+
+use super::im2col::Elem;
+use candle_core::{bail, CpuStorage, CustomOp2, DType, Layout, Result, Shape, Tensor};
+use rayon::prelude::*;
+
+/// Elements per rayon task, roughly: below this the split costs more than it saves.
+pub(super) const GRAIN: usize = 1 << 14;
+
+/// How many blocks of `block` elements one rayon task should take at least.
+pub(super) fn min_blocks(block: usize) -> usize {
+    (GRAIN / block.max(1)).max(1)
+}
+
+/// What the normalisation and pooling kernels need beyond `Elem`.
+pub(crate) trait Real:
+    Elem + PartialOrd + std::ops::Mul<Output = Self> + std::ops::Sub<Output = Self>
+{
+    const NEG_INF: Self;
+    fn to_f64(self) -> f64;
+    fn from_f64(v: f64) -> Self;
+    fn nan(self) -> bool;
+    /// The whole buffer when the storage holds this type.
+    fn buffer(s: &CpuStorage) -> Option<&[Self]>;
+    fn storage(v: Vec<Self>) -> CpuStorage;
+}
+
+impl Real for f32 {
+    const NEG_INF: f32 = f32::NEG_INFINITY;
+    #[inline(always)]
+    fn to_f64(self) -> f64 {
+        self as f64
+    }
+    #[inline(always)]
+    fn from_f64(v: f64) -> f32 {
+        v as f32
+    }
+    #[inline(always)]
+    fn nan(self) -> bool {
+        self.is_nan()
+    }
+    fn buffer(s: &CpuStorage) -> Option<&[f32]> {
+        match s {
+            CpuStorage::F32(v) => Some(v),
+            _ => None,
+        }
+    }
+    fn storage(v: Vec<f32>) -> CpuStorage {
+        CpuStorage::F32(v)
+    }
+}
+
+impl Real for f64 {
+    const NEG_INF: f64 = f64::NEG_INFINITY;
+    #[inline(always)]
+    fn to_f64(self) -> f64 {
+        self
+    }
+    #[inline(always)]
+    fn from_f64(v: f64) -> f64 {
+        v
+    }
+    #[inline(always)]
+    fn nan(self) -> bool {
+        self.is_nan()
+    }
+    fn buffer(s: &CpuStorage) -> Option<&[f64]> {
+        match s {
+            CpuStorage::F64(v) => Some(v),
+            _ => None,
+        }
+    }
+    fn storage(v: Vec<f64>) -> CpuStorage {
+        CpuStorage::F64(v)
+    }
+}
+
+/// relu that lets NaN through (so a diverging run still shows NaN, as in torch).
+#[inline(always)]
+pub(super) fn relu<T: Real>(v: T) -> T {
+    if v < T::ZERO {
+        T::ZERO
+    } else {
+        v
+    }
+}
+
+/// Whether the op's first input is f64 (else f32); other dtypes never reach the kernels, since
+/// the public entries send them to plain candle.
+pub(super) fn is_f64(name: &str, s: &CpuStorage) -> Result<bool> {
+    match s {
+        CpuStorage::F32(_) => Ok(false),
+        CpuStorage::F64(_) => Ok(true),
+        _ => bail!("{name}: only f32 or f64 inputs are supported"),
+    }
+}
+
+/// The contiguous data of one input (the public entries make every input contiguous).
+pub(super) fn input<'a, T: Real>(name: &str, s: &'a CpuStorage, l: &Layout) -> Result<&'a [T]> {
+    let Some(all) = T::buffer(s) else {
+        bail!("{name}: all inputs must share one dtype, f32 or f64")
+    };
+    match l.contiguous_offsets() {
+        Some((a, b)) => Ok(&all[a..b]),
+        None => bail!("{name}: input is not contiguous"),
+    }
+}
+
+/// Whether tensors can take a fast path: all on the CPU, all f32 or all f64, and not empty.
+pub(super) fn fast_ok(ts: &[&Tensor]) -> bool {
+    let dtype = ts[0].dtype();
+    matches!(dtype, DType::F32 | DType::F64)
+        && ts
+            .iter()
+            .all(|t| t.dtype() == dtype && t.device().is_cpu() && t.elem_count() > 0)
+}
+
+/// out[i] = f(a[i], b[i]) over equal-length slices, in parallel chunks.
+fn zip_map<T: Real>(a: &[T], b: &[T], f: impl Fn(T, T) -> T + Sync) -> Vec<T> {
+    let mut out = vec![T::ZERO; a.len()];
+    out.par_chunks_mut(GRAIN)
+        .zip(a.par_chunks(GRAIN))
+        .zip(b.par_chunks(GRAIN))
+        .for_each(|((o, a), b)| {
+            for ((o, &a), &b) in o.iter_mut().zip(a).zip(b) {
+                *o = f(a, b);
+            }
+        });
+    out
+}
+
+/// relu(a + b) for two tensors of one shape; backward passes the gradient where the output > 0.
+pub(crate) struct AddRelu;
+/// (y, dy) -> dy where y > 0, else 0: the relu gradient read off the relu's output.
+struct ReluMask;
+
+fn binary(
+    name: &str,
+    (s1, l1): (&CpuStorage, &Layout),
+    (s2, l2): (&CpuStorage, &Layout),
+    f32_fn: impl Fn(f32, f32) -> f32 + Sync,
+    f64_fn: impl Fn(f64, f64) -> f64 + Sync,
+) -> Result<(CpuStorage, Shape)> {
+    if l1.shape() != l2.shape() {
+        bail!(
+            "{name}: shapes differ, {:?} and {:?}",
+            l1.shape(),
+            l2.shape()
+        );
+    }
+    let out = if is_f64(name, s1)? {
+        f64::storage(zip_map(input(name, s1, l1)?, input(name, s2, l2)?, f64_fn))
+    } else {
+        f32::storage(zip_map(input(name, s1, l1)?, input(name, s2, l2)?, f32_fn))
+    };
+    Ok((out, l1.shape().clone()))
+}
+
+impl CustomOp2 for AddRelu {
+    fn name(&self) -> &'static str {
+        "fast-add-relu"
+    }
+    fn cpu_fwd(
+        &self,
+        s1: &CpuStorage,
+        l1: &Layout,
+        s2: &CpuStorage,
+        l2: &Layout,
+    ) -> Result<(CpuStorage, Shape)> {
+        binary(
+            self.name(),
+            (s1, l1),
+            (s2, l2),
+            |a, b| relu(a + b),
+            |a, b| relu(a + b),
+        )
+    }
+    fn bwd(
+        &self,
+        _a: &Tensor,
+        _b: &Tensor,
+        res: &Tensor,
+        dy: &Tensor,
+    ) -> Result<(Option<Tensor>, Option<Tensor>)> {
+        let g = relu_grad(res, dy)?;
+        Ok((Some(g.clone()), Some(g)))
+    }
+}
+
+impl CustomOp2 for ReluMask {
+    fn name(&self) -> &'static str {
+        "fast-relu-mask"
+    }
+    fn cpu_fwd(
+        &self,
+        s1: &CpuStorage,
+        l1: &Layout,
+        s2: &CpuStorage,
+        l2: &Layout,
+    ) -> Result<(CpuStorage, Shape)> {
+        binary(
+            self.name(),
+            (s1, l1),
+            (s2, l2),
+            |y, d| if y > 0.0 { d } else { 0.0 },
+            |y, d| if y > 0.0 { d } else { 0.0 },
+        )
+    }
+}
+
+/// The gradient through a relu from its (contiguous) output `y` and the incoming gradient.
+fn relu_grad(y: &Tensor, dy: &Tensor) -> Result<Tensor> {
+    y.apply_op2_no_bwd(&dy.contiguous()?, &ReluMask)
+}
+
+/// Plain candle relu(a + b).
+pub(crate) fn add_relu_plain(a: &Tensor, b: &Tensor) -> Result<Tensor> {
+    (a + b)?.relu()
+}
+
+/// The fast path where it applies (same shape, f32/f64, CPU), else plain candle.
+pub(crate) fn add_relu_fast(a: &Tensor, b: &Tensor) -> Result<Tensor> {
+    if fast_ok(&[a, b]) && a.shape() == b.shape() {
+        a.contiguous()?.apply_op2(&b.contiguous()?, AddRelu)
+    } else {
+        add_relu_plain(a, b)
+    }
+}

@@ -1,0 +1,173 @@
+//! The run configuration of `uvonav train-vo` (TOML, unknown keys rejected). The resolved config
+//! is written beside the checkpoints, so a run folder says exactly what produced it.
+
+use super::loss::LossConfig;
+use super::net::NetConfig;
+use super::optim::OptimizerKind;
+use anyhow::{Context, Result};
+use serde::{Deserialize, Serialize};
+use std::path::{Path, PathBuf};
+
+#[derive(Clone, Copy, Debug, PartialEq, Eq, Serialize, Deserialize)]
+pub enum Supervision {
+    /// The method: the reprojection loss only, no pose label anywhere.
+    #[serde(rename = "photometric")]
+    Photometric,
+    /// BASELINE ONLY: L1 on the true relative poses (the supervised-VO comparison). Reads the
+    /// dataset's pose files; never the default.
+    #[serde(rename = "supervised-baseline")]
+    SupervisedBaseline,
+}
+
+#[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
+#[serde(default, deny_unknown_fields)]
+pub struct TrainConfig {
+    pub supervision: Supervision,
+    pub optimizer: OptimizerKind,
+    pub lr: f64,
+    pub batch: usize,
+    pub epochs: usize,
+    /// The learning rate is multiplied by `lr_decay` for the last `lr_decay_last_epochs` epochs.
+    pub lr_decay_last_epochs: usize,
+    pub lr_decay: f64,
+    pub seed: u64,
+    /// Steps between checkpoints (and at every epoch end).
+    pub checkpoint_every: usize,
+    /// Triples per epoch at most (a shorter schedule); all of them when absent.
+    #[serde(default)]
+    pub samples_per_epoch: Option<usize>,
+    /// Only the dataset's first chunks (tiny runs and tests).
+    #[serde(default)]
+    pub max_chunks: Option<usize>,
+}
+
+impl Default for TrainConfig {
+    fn default() -> Self {
+        Self {
+            supervision: Supervision::Photometric,
+            optimizer: OptimizerKind::RmsProp,
+            lr: 1e-4,
+            batch: 32,
+            epochs: 20,
+            lr_decay_last_epochs: 5,
+            lr_decay: 0.1,
+            seed: 0,
+            checkpoint_every: 200,
+            samples_per_epoch: None,
+            max_chunks: None,
+        }
+    }
+}
+
+#[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct VoConfig {
+    /// The training dataset folder (`uvonav gen-dataset`); its resolution is the network's.
+    pub dataset: PathBuf,
+    /// The run folder: checkpoints, resolved config, loss CSV and plot.
+    pub out: PathBuf,
+    #[serde(default)]
+    pub model: NetConfig,
+    #[serde(default)]
+    pub loss: LossConfig,
+    #[serde(default)]
+    pub train: TrainConfig,
+}
+
+impl VoConfig {
+    pub fn from_toml(text: &str, origin: &str) -> Result<Self> {
+        let c: VoConfig = toml::from_str(text).with_context(|| format!("config {origin}"))?;
+        c.check().with_context(|| format!("config {origin}"))?;
+        Ok(c)
+    }
+
+    pub fn load(path: &Path) -> Result<Self> {
+        let text = std::fs::read_to_string(path)
+            .with_context(|| format!("reading config {}", path.display()))?;
+        Self::from_toml(&text, &path.display().to_string())
+    }
+
+    pub fn to_toml(&self) -> String {
+        toml::to_string_pretty(self).expect("a VoConfig always serialises")
+    }
+
+    fn check(&self) -> Result<()> {
+        let t = &self.train;
+        anyhow::ensure!(t.batch >= 1, "train.batch must be at least 1");
+        anyhow::ensure!(t.epochs >= 1, "train.epochs must be at least 1");
+        anyhow::ensure!(t.lr > 0.0 && t.lr.is_finite(), "train.lr must be positive");
+        anyhow::ensure!(
+            t.checkpoint_every >= 1,
+            "train.checkpoint_every must be at least 1"
+        );
+        anyhow::ensure!(self.model.width >= 1, "model.width must be at least 1");
+        for (name, b) in [
+            ("lateral", self.model.bins.lateral),
+            ("forward", self.model.bins.forward),
+            ("yaw", self.model.bins.yaw),
+        ] {
+            anyhow::ensure!(
+                b.n >= 2 && b.hi > b.lo,
+                "model.bins.{name}: need n >= 2 and hi > lo (got n {}, [{}, {}])",
+                b.n,
+                b.lo,
+                b.hi
+            );
+        }
+        Ok(())
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn shipped_configs_parse_and_round_trip() {
+        let root = Path::new(env!("CARGO_MANIFEST_DIR")).join("configs");
+        let mut paths = vec![root.join("paper.toml"), root.join("cpu.toml")];
+        let mut table: Vec<PathBuf> = std::fs::read_dir(root.join("table3"))
+            .unwrap()
+            .map(|e| e.unwrap().path())
+            .collect();
+        table.sort();
+        assert_eq!(
+            table.len(),
+            7,
+            "six Table III rows and the supervised baseline"
+        );
+        paths.extend(table);
+        for p in paths {
+            let c = VoConfig::load(&p).unwrap();
+            let name = p.file_name().unwrap().to_string_lossy().to_string();
+            // Only the file named as the baseline may read true poses.
+            let baseline = name.starts_with("supervised-baseline");
+            assert_eq!(
+                c.train.supervision == Supervision::SupervisedBaseline,
+                baseline,
+                "{name}"
+            );
+            let again = VoConfig::from_toml(&c.to_toml(), "round trip").unwrap();
+            assert_eq!(c, again);
+        }
+        let paper =
+            VoConfig::load(&Path::new(env!("CARGO_MANIFEST_DIR")).join("configs/paper.toml"))
+                .unwrap();
+        assert_eq!(
+            (paper.model.width, paper.train.batch, paper.train.epochs),
+            (64, 32, 20)
+        );
+    }
+
+    #[test]
+    fn unknown_keys_and_bad_values_are_rejected() {
+        let e = VoConfig::from_toml("dataset = 'd'\nout = 'o'\nbatchsize = 3\n", "t").unwrap_err();
+        assert!(format!("{e:#}").contains("batchsize"), "{e:#}");
+        let e =
+            VoConfig::from_toml("dataset = 'd'\nout = 'o'\n[train]\nbatch = 0\n", "t").unwrap_err();
+        assert!(format!("{e:#}").contains("batch"), "{e:#}");
+        let e = VoConfig::from_toml("dataset = 'd'\nout = 'o'\n[model]\ninput = 'rgbx'\n", "t")
+            .unwrap_err();
+        assert!(format!("{e:#}").contains("rgbx"), "{e:#}");
+    }
+}

@@ -1,0 +1,282 @@
+//! The unsupervised reprojection loss (paper eqs. 3 and 5, Monodepth2's per-pixel minimum and
+//! auto-masking): the target frame's pixels are back-projected with its SENSOR depth, moved by the
+//! predicted pose into each source frame (t-1, t+1) and compared with the source's cues there.
+//!
+//! Per pixel and source: 0.15 L1 + 0.85 SSIM (3x3) on RGB, plus L1 on depth and on the vertical
+//! edges (weights 1.0). The depth term compares the source's depth reading with the point's
+//! depth in the source camera (not the target's reading: those differ by the motion itself).
+//! A pixel counts where the target depth exceeds `min_depth_m`; a source counts for it where the
+//! warp lands inside the image, in front of the camera and on a valid source depth reading.
+
+use super::cues::{self, CueSet, CUE_CHANNELS};
+use super::geometry::{reproject, MotionBatch, PixelRays};
+use crate::ops;
+use candle_core::{Result, Tensor};
+use serde::{Deserialize, Serialize};
+
+#[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
+#[serde(default, deny_unknown_fields)]
+pub struct LossConfig {
+    /// The reconstruction cues (ablation axis): rgb, rgbd or rgbd+e.
+    pub cues: CueSet,
+    pub rgb_l1: f64,
+    pub rgb_ssim: f64,
+    pub depth: f64,
+    pub edge: f64,
+    pub min_depth_m: f64,
+    /// Per-pixel minimum over the sources (false: their valid mean).
+    pub min_reprojection: bool,
+    /// The unwarped sources compete in the minimum (Monodepth2 auto-masking).
+    pub automask: bool,
+    /// Sigma of the vertical-edge filter in pixels.
+    pub edge_sigma: f32,
+    /// Scales of the loss: 1 = full resolution only; k adds k-1 levels, each half the size of the
+    /// one before (2x2 means of the cue images). Coarse levels widen the basin of the pose.
+    pub scales: usize,
+}
+
+impl Default for LossConfig {
+    fn default() -> Self {
+        Self {
+            cues: CueSet::RgbdEdge,
+            rgb_l1: 0.15,
+            rgb_ssim: 0.85,
+            depth: 1.0,
+            edge: 1.0,
+            min_depth_m: 0.1,
+            min_reprojection: true,
+            automask: true,
+            edge_sigma: 1.0,
+            scales: 1,
+        }
+    }
+}
+
+/// Error of an invalid candidate, so the minimum never picks it.
+const INVALID: f64 = 1e4;
+
+/// Reflect-padded 3x3 box mean of (B, C, H, W).
+fn box3(x: &Tensor) -> Result<Tensor> {
+    let (_, _, h, w) = x.dims4()?;
+    let x = Tensor::cat(&[x.narrow(2, 1, 1)?, x.clone(), x.narrow(2, h - 2, 1)?], 2)?;
+    let rows = ((x.narrow(2, 0, h)? + x.narrow(2, 1, h)?)? + x.narrow(2, 2, h)?)?;
+    let x = Tensor::cat(
+        &[
+            rows.narrow(3, 1, 1)?,
+            rows.clone(),
+            rows.narrow(3, w - 2, 1)?,
+        ],
+        3,
+    )?;
+    let s = ((x.narrow(3, 0, w)? + x.narrow(3, 1, w)?)? + x.narrow(3, 2, w)?)?;
+    s.affine(1.0 / 9.0, 0.0)
+}
+
+/// SSIM dissimilarity (1 - SSIM) / 2 clamped to [0, 1], per pixel and channel, 3x3 windows.
+pub fn ssim_dissimilarity(x: &Tensor, y: &Tensor) -> Result<Tensor> {
+    let (c1, c2) = (0.01f64.powi(2), 0.03f64.powi(2));
+    let (mx, my) = (box3(x)?, box3(y)?);
+    let (mx2, my2, mxy) = (mx.sqr()?, my.sqr()?, (&mx * &my)?);
+    let sx = (box3(&x.sqr()?)? - &mx2)?;
+    let sy = (box3(&y.sqr()?)? - &my2)?;
+    let sxy = (box3(&(x * y)?)? - &mxy)?;
+    let num = (mxy.affine(2.0, c1)? * sxy.affine(2.0, c2)?)?;
+    let den = ((mx2 + my2)?.affine(1.0, c1)? * (sx + sy)?.affine(1.0, c2)?)?;
+    (num / den)?.affine(-0.5, 0.5)?.clamp(0.0, 1.0)
+}
+
+/// Photometric error (B, 1, H, W) of `src` (B, 7, H, W) against `tgt` (B, 7, H, W);
+/// `point_depth` (B, 1, H, W) is what the source's depth should read at each pixel.
+fn pixel_error(
+    src: &Tensor,
+    tgt: &Tensor,
+    point_depth: &Tensor,
+    cfg: &LossConfig,
+) -> Result<Tensor> {
+    let rgb = |t: &Tensor| t.narrow(1, cues::RGB.start, 3);
+    let (sr, tr) = (rgb(src)?, rgb(tgt)?);
+    let mut e = ((&sr - &tr)?.abs()?.mean_keepdim(1)? * cfg.rgb_l1)?;
+    if cfg.rgb_ssim != 0.0 {
+        e = (e + (ssim_dissimilarity(&sr, &tr)?.mean_keepdim(1)? * cfg.rgb_ssim)?)?;
+    }
+    if cfg.cues.depth() && cfg.depth != 0.0 {
+        let sd = src.narrow(1, cues::DEPTH.start, 1)?;
+        e = (e + ((sd - point_depth)?.abs()? * cfg.depth)?)?;
+    }
+    if cfg.cues.edge() && cfg.edge != 0.0 {
+        let edge = |t: &Tensor| t.narrow(1, cues::EDGE.start, 3);
+        e = (e + ((edge(src)? - edge(tgt)?)?.abs()?.mean_keepdim(1)? * cfg.edge)?)?;
+    }
+    Ok(e)
+}
+
+/// One source frame of a target: its cue image and its pose in the target frame.
+pub struct Source<'a> {
+    pub cues: &'a Tensor,
+    pub pose_in_target: MotionBatch,
+}
+
+pub struct LossOut {
+    /// Mean per-pixel error over the valid pixels (a scalar).
+    pub loss: Tensor,
+    /// Fraction of target pixels that counted.
+    pub valid_fraction: f32,
+    /// Fraction of counted pixels where an unwarped source won (auto-masked).
+    pub automasked_fraction: f32,
+}
+
+/// The reprojection loss of target cues `tgt` (B, 7, H, W) given its sources. `tie_noise`
+/// (B, 1, H, W), small uniform values (1e-5 scale), breaks ties in favour of a warped source.
+pub fn reprojection_loss(
+    rays: &PixelRays,
+    tgt: &Tensor,
+    sources: &[Source],
+    cfg: &LossConfig,
+    tie_noise: &Tensor,
+) -> Result<LossOut> {
+    let (b, c, h, w) = tgt.dims4()?;
+    assert_eq!(c, CUE_CHANNELS);
+    let depth_t = tgt.narrow(1, cues::DEPTH.start, 1)?;
+    let depth_flat = depth_t.reshape((b, h * w))?;
+    let pixel_ok = depth_t.ge(cfg.min_depth_m)?.to_dtype(tgt.dtype())?;
+    let mut warped_errors = Vec::new();
+    let mut valids = Vec::new();
+    for s in sources {
+        let r = reproject(rays, &depth_flat, &s.pose_in_target)?;
+        let warped = ops::bilinear_sample(s.cues, &r.u, &r.v)?.reshape((b, c, h, w))?;
+        let inside = ops::inside_mask(&r.u, &r.v, w, h)?;
+        let src_depth_ok = warped
+            .narrow(1, cues::DEPTH.start, 1)?
+            .detach()
+            .ge(cfg.min_depth_m)?
+            .to_dtype(tgt.dtype())?;
+        let valid = (inside.mul(&r.in_front)?.reshape((b, 1, h, w))? * src_depth_ok)?;
+        let e = pixel_error(&warped, tgt, &r.depth.reshape((b, 1, h, w))?, cfg)?;
+        warped_errors.push(e);
+        valids.push(valid);
+    }
+    let mut any_valid = valids[0].clone();
+    for v in &valids[1..] {
+        any_valid = any_valid.maximum(v)?;
+    }
+    let mask = (any_valid * &pixel_ok)?;
+    let per_pixel = if cfg.min_reprojection {
+        let mut cands: Vec<Tensor> = warped_errors
+            .iter()
+            .zip(&valids)
+            .map(|(e, v)| e + (v.affine(-INVALID, INVALID)?))
+            .collect::<Result<_>>()?;
+        let n_warped = cands.len();
+        if cfg.automask {
+            for s in sources {
+                let id = pixel_error(s.cues, tgt, &s.cues.narrow(1, cues::DEPTH.start, 1)?, cfg)?;
+                cands.push((id + tie_noise)?);
+            }
+        }
+        let all = Tensor::cat(&cands, 1)?;
+        let min = all.min_keepdim(1)?;
+        let automasked = if cfg.automask {
+            let best_warped = all.narrow(1, 0, n_warped)?.min_keepdim(1)?;
+            let masked = best_warped.gt(&min)?.to_dtype(tgt.dtype())?;
+            (masked * &mask)?
+                .sum_all()?
+                .to_dtype(candle_core::DType::F64)?
+                .to_scalar::<f64>()?
+        } else {
+            0.0
+        };
+        (min, automasked)
+    } else {
+        let mut num = (&warped_errors[0] * &valids[0])?;
+        let mut den = valids[0].clone();
+        for (e, v) in warped_errors.iter().zip(&valids).skip(1) {
+            num = (num + (e * v)?)?;
+            den = (den + v)?;
+        }
+        ((num / den.clamp(1.0, f64::INFINITY)?)?, 0.0)
+    };
+    let (per_pixel, automasked) = per_pixel;
+    let count = mask
+        .sum_all()?
+        .to_dtype(candle_core::DType::F64)?
+        .to_scalar::<f64>()?;
+    let loss = ((per_pixel * &mask)?.sum_all()? / count.max(1.0))?;
+    Ok(LossOut {
+        loss,
+        valid_fraction: (count / (b * h * w) as f64) as f32,
+        automasked_fraction: (automasked / count.max(1.0)) as f32,
+    })
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use candle_core::Device;
+
+    #[test]
+    fn ssim_of_an_image_with_itself_is_zero() {
+        let dev = Device::Cpu;
+        let x = Tensor::rand(0f32, 1f32, (2, 3, 7, 9), &dev).unwrap();
+        let d = ssim_dissimilarity(&x, &x).unwrap();
+        assert!(
+            d.abs()
+                .unwrap()
+                .max_all()
+                .unwrap()
+                .to_scalar::<f32>()
+                .unwrap()
+                < 1e-6
+        );
+        let y = Tensor::rand(0f32, 1f32, (2, 3, 7, 9), &dev).unwrap();
+        let d = ssim_dissimilarity(&x, &y).unwrap();
+        assert!(d.mean_all().unwrap().to_scalar::<f32>().unwrap() > 0.1);
+    }
+
+    #[test]
+    fn box_filter_is_a_reflect_padded_mean() {
+        let dev = Device::Cpu;
+        let v: Vec<f64> = (0..20).map(|i| (i * i % 7) as f64).collect();
+        let x = Tensor::from_vec(v.clone(), (1, 1, 4, 5), &dev).unwrap();
+        let b = box3(&x)
+            .unwrap()
+            .flatten_all()
+            .unwrap()
+            .to_vec1::<f64>()
+            .unwrap();
+        let refl = |i: isize, n: isize| {
+            if i < 0 {
+                -i
+            } else if i >= n {
+                2 * n - 2 - i
+            } else {
+                i
+            }
+        };
+        for y in 0..4isize {
+            for xx in 0..5isize {
+                let mut s = 0.0;
+                for dy in -1..=1 {
+                    for dx in -1..=1 {
+                        s += v[(refl(y + dy, 4) * 5 + refl(xx + dx, 5)) as usize];
+                    }
+                }
+                assert!((b[(y * 5 + xx) as usize] - s / 9.0).abs() < 1e-12);
+            }
+        }
+    }
+}
+
+/// The cue images of the loss pyramid: level 0 is `cues` itself, each next level the 2x2 mean
+/// of the previous one (data only, outside autograd).
+pub fn cue_pyramid(cues: &Tensor, scales: usize) -> Result<Vec<Tensor>> {
+    let mut out = vec![cues.clone()];
+    for _ in 1..scales.max(1) {
+        let last = out.last().unwrap();
+        let (_, _, h, w) = last.dims4()?;
+        if h < 8 || w < 8 {
+            break;
+        }
+        out.push(last.avg_pool2d(2)?);
+    }
+    Ok(out)
+}

@@ -1,0 +1,413 @@
+//! CP-Net (paper section III-C): a ResNet18 with GroupNorm over a pair of frames, three 3x3 conv
+//! layers with ReLU, global average pooling, and three fully connected heads whose softmax over
+//! binned motions ("LM probability volumes") gives the pose as an expectation (paper eqs. 6-7).
+//! The regression head (Monodepth2-style pose decoder) is the baseline that shares everything else.
+//!
+//! Ordinary candle code: every conv, norm, pool and residual join goes through `crate::ops`,
+//! whose one switch picks the fast CPU kernels or plain candle.
+
+use super::cues::CueSet;
+use super::geometry::MotionBatch;
+use crate::ops;
+use candle_core::{Module, Result, Tensor, D};
+use candle_nn::{Init, Linear, VarBuilder};
+use serde::{Deserialize, Serialize};
+
+/// Uniform bins of one motion component: `n` values from `lo` to `hi` inclusive.
+#[derive(Clone, Copy, Debug, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct Bins {
+    pub lo: f32,
+    pub hi: f32,
+    pub n: usize,
+}
+
+impl Bins {
+    pub fn values(&self) -> Vec<f32> {
+        let step = (self.hi - self.lo) / (self.n.max(2) - 1) as f32;
+        (0..self.n).map(|i| self.lo + step * i as f32).collect()
+    }
+    pub fn contains(&self, v: f32) -> bool {
+        v >= self.lo && v <= self.hi
+    }
+}
+
+/// CP-Net's bins, per component (REFERENCE section 8).
+#[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
+#[serde(default, deny_unknown_fields)]
+pub struct BinSet {
+    /// Lateral motion dx (m).
+    pub lateral: Bins,
+    /// Forward motion dz (m; habitat forward is -z, so a forward step is negative).
+    pub forward: Bins,
+    pub yaw: Bins,
+}
+
+impl Default for BinSet {
+    fn default() -> Self {
+        Self {
+            lateral: Bins {
+                lo: -0.25,
+                hi: 0.25,
+                n: 51,
+            },
+            forward: Bins {
+                lo: -0.40,
+                hi: 0.05,
+                n: 51,
+            },
+            yaw: Bins {
+                lo: -0.40,
+                hi: 0.40,
+                n: 81,
+            },
+        }
+    }
+}
+
+#[derive(Clone, Copy, Debug, PartialEq, Eq, Serialize, Deserialize)]
+pub enum HeadKind {
+    /// Softmax over bins, pose = expectation (the paper's).
+    #[serde(rename = "cpnet")]
+    CpNet,
+    /// Direct regression of (dx, dz, dyaw) (baseline).
+    #[serde(rename = "regression")]
+    Regression,
+}
+
+#[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
+#[serde(default, deny_unknown_fields)]
+pub struct NetConfig {
+    /// The cues of each frame fed to the network (ablation axis).
+    pub input: CueSet,
+    pub head: HeadKind,
+    /// ResNet18 base width (64 = torchvision, 32 = habitat).
+    pub width: usize,
+    /// Channels of the three conv layers after the encoder.
+    pub head_channels: usize,
+    pub bins: BinSet,
+}
+
+impl Default for NetConfig {
+    fn default() -> Self {
+        Self {
+            input: CueSet::RgbdEdge,
+            head: HeadKind::CpNet,
+            width: 64,
+            head_channels: 256,
+            bins: BinSet::default(),
+        }
+    }
+}
+
+/// Scale of the regression head's raw outputs (keeps initial poses small, as Monodepth2's 0.01).
+const REGRESSION_SCALE: f64 = 0.1;
+
+struct Conv {
+    w: Tensor,
+    b: Option<Tensor>,
+    stride: usize,
+    pad: usize,
+}
+
+impl Conv {
+    fn new(
+        vb: VarBuilder,
+        cin: usize,
+        cout: usize,
+        k: usize,
+        stride: usize,
+        bias: bool,
+    ) -> Result<Self> {
+        let fan_in = (cin * k * k) as f64;
+        // Kaiming-normal for ReLU networks.
+        let init = Init::Randn {
+            mean: 0.0,
+            stdev: (2.0 / fan_in).sqrt(),
+        };
+        let w = vb.get_with_hints((cout, cin, k, k), "weight", init)?;
+        let b = if bias {
+            Some(vb.get_with_hints(cout, "bias", Init::Const(0.0))?)
+        } else {
+            None
+        };
+        Ok(Self {
+            w,
+            b,
+            stride,
+            pad: k / 2,
+        })
+    }
+    fn forward(&self, x: &Tensor) -> Result<Tensor> {
+        let y = ops::conv2d(x, &self.w, self.stride, self.pad)?;
+        match &self.b {
+            Some(b) => y.broadcast_add(&b.reshape((1, b.dim(0)?, 1, 1))?),
+            None => Ok(y),
+        }
+    }
+}
+
+struct Norm {
+    gamma: Tensor,
+    beta: Tensor,
+    groups: usize,
+}
+
+impl Norm {
+    /// GroupNorm with a group per 16 channels (at least one), as the habitat ResNets.
+    fn new(vb: VarBuilder, c: usize) -> Result<Self> {
+        Ok(Self {
+            gamma: vb.get_with_hints(c, "weight", Init::Const(1.0))?,
+            beta: vb.get_with_hints(c, "bias", Init::Const(0.0))?,
+            groups: (c / 16).max(1),
+        })
+    }
+    fn forward(&self, x: &Tensor, relu: bool) -> Result<Tensor> {
+        ops::group_norm(x, self.groups, &self.gamma, &self.beta, 1e-5, relu)
+    }
+}
+
+struct Block {
+    c1: Conv,
+    n1: Norm,
+    c2: Conv,
+    n2: Norm,
+    down: Option<(Conv, Norm)>,
+}
+
+impl Block {
+    fn new(vb: VarBuilder, cin: usize, cout: usize, stride: usize) -> Result<Self> {
+        let down = if stride != 1 || cin != cout {
+            Some((
+                Conv::new(vb.pp("down.conv"), cin, cout, 1, stride, false)?,
+                Norm::new(vb.pp("down.norm"), cout)?,
+            ))
+        } else {
+            None
+        };
+        Ok(Self {
+            c1: Conv::new(vb.pp("conv1"), cin, cout, 3, stride, false)?,
+            n1: Norm::new(vb.pp("norm1"), cout)?,
+            c2: Conv::new(vb.pp("conv2"), cout, cout, 3, 1, false)?,
+            n2: Norm::new(vb.pp("norm2"), cout)?,
+            down,
+        })
+    }
+    fn forward(&self, x: &Tensor) -> Result<Tensor> {
+        let y = self.n1.forward(&self.c1.forward(x)?, true)?;
+        let y = self.n2.forward(&self.c2.forward(&y)?, false)?;
+        let skip = match &self.down {
+            Some((c, n)) => n.forward(&c.forward(x)?, false)?,
+            None => x.clone(),
+        };
+        ops::add_relu(&y, &skip)
+    }
+}
+
+/// The pose network's output for a batch of frame pairs (A, B): B's pose in A's frame.
+pub struct PoseOutput {
+    pub motion: MotionBatch,
+    /// Per component (lateral, forward, yaw): the bin logits (CP-Net head only).
+    pub logits: Option<[Tensor; 3]>,
+}
+
+pub struct CpNet {
+    pub cfg: NetConfig,
+    stem: Conv,
+    stem_norm: Norm,
+    blocks: Vec<Block>,
+    convs: Vec<Conv>,
+    heads: Vec<Linear>,
+    bin_values: Vec<Tensor>,
+}
+
+fn linear(vb: VarBuilder, cin: usize, cout: usize) -> Result<Linear> {
+    let bound = 1.0 / (cin as f64).sqrt();
+    let w = vb.get_with_hints(
+        (cout, cin),
+        "weight",
+        Init::Uniform {
+            lo: -bound,
+            up: bound,
+        },
+    )?;
+    let b = vb.get_with_hints(cout, "bias", Init::Const(0.0))?;
+    Ok(Linear::new(w, Some(b)))
+}
+
+impl CpNet {
+    pub fn new(vb: VarBuilder, cfg: &NetConfig) -> Result<Self> {
+        let w = cfg.width;
+        let cin = 2 * cfg.input.channels();
+        let mut blocks = Vec::new();
+        let mut c = w;
+        for (i, m) in [1, 2, 4, 8].into_iter().enumerate() {
+            let stride = if i == 0 { 1 } else { 2 };
+            blocks.push(Block::new(
+                vb.pp(format!("layer{}.0", i + 1)),
+                c,
+                w * m,
+                stride,
+            )?);
+            blocks.push(Block::new(
+                vb.pp(format!("layer{}.1", i + 1)),
+                w * m,
+                w * m,
+                1,
+            )?);
+            c = w * m;
+        }
+        let hc = cfg.head_channels;
+        let convs = (0..3)
+            .map(|i| {
+                Conv::new(
+                    vb.pp(format!("pose_conv{i}")),
+                    if i == 0 { c } else { hc },
+                    hc,
+                    3,
+                    1,
+                    true,
+                )
+            })
+            .collect::<Result<Vec<_>>>()?;
+        let b = &cfg.bins;
+        let (heads, bin_values) = match cfg.head {
+            HeadKind::CpNet => {
+                let mut heads = Vec::new();
+                let mut vals = Vec::new();
+                for (name, bins) in [
+                    ("lateral", b.lateral),
+                    ("forward", b.forward),
+                    ("yaw", b.yaw),
+                ] {
+                    heads.push(linear(vb.pp(format!("head_{name}")), hc, bins.n)?);
+                    vals.push(
+                        Tensor::from_vec(bins.values(), (1, bins.n), vb.device())?
+                            .to_dtype(vb.dtype())?,
+                    );
+                }
+                (heads, vals)
+            }
+            HeadKind::Regression => (vec![linear(vb.pp("head_regression"), hc, 3)?], vec![]),
+        };
+        Ok(Self {
+            cfg: cfg.clone(),
+            stem: Conv::new(vb.pp("conv1"), cin, w, 7, 2, false)?,
+            stem_norm: Norm::new(vb.pp("norm1"), w)?,
+            blocks,
+            convs,
+            heads,
+            bin_values,
+        })
+    }
+
+    /// `x` is (B, 2 * input channels, H, W): frame A's cues then frame B's.
+    pub fn forward(&self, x: &Tensor) -> Result<PoseOutput> {
+        let y = self.stem_norm.forward(&self.stem.forward(x)?, true)?;
+        let mut y = ops::max_pool2d(&y, 3, 2, 1)?;
+        for b in &self.blocks {
+            y = b.forward(&y)?;
+        }
+        for c in &self.convs {
+            y = c.forward(&y)?.relu()?;
+        }
+        let f = y.mean(D::Minus1)?.mean(D::Minus1)?;
+        match self.cfg.head {
+            HeadKind::CpNet => {
+                let logits: Vec<Tensor> = self
+                    .heads
+                    .iter()
+                    .map(|h| h.forward(&f))
+                    .collect::<Result<_>>()?;
+                let e: Vec<Tensor> = logits
+                    .iter()
+                    .zip(&self.bin_values)
+                    .map(|(l, v)| lm_expectation(l, v))
+                    .collect::<Result<_>>()?;
+                Ok(PoseOutput {
+                    motion: MotionBatch {
+                        dx: e[0].clone(),
+                        dz: e[1].clone(),
+                        dyaw: e[2].clone(),
+                    },
+                    logits: Some([logits[0].clone(), logits[1].clone(), logits[2].clone()]),
+                })
+            }
+            HeadKind::Regression => {
+                let o = (self.heads[0].forward(&f)? * REGRESSION_SCALE)?;
+                Ok(PoseOutput {
+                    motion: MotionBatch {
+                        dx: o.narrow(1, 0, 1)?.squeeze(1)?,
+                        dz: o.narrow(1, 1, 1)?.squeeze(1)?,
+                        dyaw: o.narrow(1, 2, 1)?.squeeze(1)?,
+                    },
+                    logits: None,
+                })
+            }
+        }
+    }
+}
+
+/// The LM expectation: softmax over the bins of `logits` (B, N) weighted by `values` (1, N).
+pub fn lm_expectation(logits: &Tensor, values: &Tensor) -> Result<Tensor> {
+    ops::softmax_expectation(logits, values)
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use candle_core::{DType, Device};
+    use candle_nn::VarMap;
+
+    #[test]
+    fn lm_expectation_is_exact_for_one_hot_logits() {
+        let dev = Device::Cpu;
+        let bins = BinSet::default().yaw;
+        let vals = bins.values();
+        let v = Tensor::from_vec(vals.clone(), (1, bins.n), &dev).unwrap();
+        for k in [0usize, 17, 40, 80] {
+            let mut l = vec![-1e4f32; bins.n];
+            l[k] = 0.0;
+            let l = Tensor::from_vec(l, (1, bins.n), &dev).unwrap();
+            let e = lm_expectation(&l, &v).unwrap().to_vec1::<f32>().unwrap()[0];
+            assert!((e - vals[k]).abs() < 1e-7, "bin {k}: {e} vs {}", vals[k]);
+        }
+        assert!((vals[40]).abs() < 1e-7 && (vals[1] - vals[0] - 0.01).abs() < 1e-6);
+    }
+
+    #[test]
+    fn shapes_for_every_head_and_input() {
+        let dev = Device::Cpu;
+        for (input, head) in [
+            (CueSet::Rgb, HeadKind::CpNet),
+            (CueSet::Rgbd, HeadKind::Regression),
+            (CueSet::RgbdEdge, HeadKind::CpNet),
+        ] {
+            let vm = VarMap::new();
+            let vb = VarBuilder::from_varmap(&vm, DType::F32, &dev);
+            let cfg = NetConfig {
+                input,
+                head,
+                width: 8,
+                head_channels: 16,
+                ..Default::default()
+            };
+            let net = CpNet::new(vb, &cfg).unwrap();
+            let x = Tensor::rand(0f32, 1f32, (3, 2 * input.channels(), 40, 48), &dev).unwrap();
+            let out = net.forward(&x).unwrap();
+            assert_eq!(out.motion.dx.dims(), &[3]);
+            assert_eq!(out.logits.is_some(), head == HeadKind::CpNet);
+            let rows = out.motion.to_rows().unwrap();
+            let b = &cfg.bins;
+            if head == HeadKind::CpNet {
+                for r in rows {
+                    assert!(
+                        b.lateral.contains(r[0])
+                            && b.forward.contains(r[1])
+                            && b.yaw.contains(r[2])
+                    );
+                }
+            }
+        }
+    }
+}

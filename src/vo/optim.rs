@@ -1,0 +1,163 @@
+//! Optimisers with PyTorch's update rules (RMSprop as the authors used; Adam as the PyTorch peer
+//! bench uses) and a state that is saved with each checkpoint, so a resumed run continues exactly.
+
+use anyhow::{Context, Result};
+use candle_core::{Tensor, Var};
+use serde::{Deserialize, Serialize};
+use std::collections::HashMap;
+use std::path::Path;
+
+#[derive(Clone, Copy, Debug, PartialEq, Eq, Serialize, Deserialize)]
+pub enum OptimizerKind {
+    /// torch.optim.RMSprop defaults: alpha 0.99, eps 1e-8, no momentum.
+    #[serde(rename = "rmsprop")]
+    RmsProp,
+    /// torch.optim.Adam defaults: betas (0.9, 0.999), eps 1e-8.
+    #[serde(rename = "adam")]
+    Adam,
+}
+
+pub struct Optimizer {
+    kind: OptimizerKind,
+    /// (name, parameter), sorted by name so state files line up.
+    params: Vec<(String, Var)>,
+    /// First and second moment per parameter (RMSprop uses only the second).
+    m: Vec<Tensor>,
+    v: Vec<Tensor>,
+    pub steps: u64,
+}
+
+impl Optimizer {
+    pub fn new(kind: OptimizerKind, mut params: Vec<(String, Var)>) -> Result<Self> {
+        params.sort_by(|a, b| a.0.cmp(&b.0));
+        let zeros = |p: &Var| p.as_tensor().zeros_like();
+        let m = params
+            .iter()
+            .map(|(_, p)| zeros(p))
+            .collect::<candle_core::Result<_>>()?;
+        let v = params
+            .iter()
+            .map(|(_, p)| zeros(p))
+            .collect::<candle_core::Result<_>>()?;
+        Ok(Self {
+            kind,
+            params,
+            m,
+            v,
+            steps: 0,
+        })
+    }
+
+    /// One update with learning rate `lr` from the gradients of `loss`.
+    pub fn backward_step(&mut self, loss: &Tensor, lr: f64) -> Result<()> {
+        let grads = loss.backward()?;
+        self.steps += 1;
+        let t = self.steps as i32;
+        for (i, (_, p)) in self.params.iter().enumerate() {
+            let Some(g) = grads.get(p.as_tensor()) else {
+                continue;
+            };
+            match self.kind {
+                OptimizerKind::RmsProp => {
+                    let (alpha, eps) = (0.99, 1e-8);
+                    let v = ((&self.v[i] * alpha)? + (g.sqr()? * (1.0 - alpha))?)?;
+                    let upd = (g / (v.sqrt()? + eps)?)?;
+                    p.set(&(p.as_tensor() - (upd * lr)?)?)?;
+                    self.v[i] = v;
+                }
+                OptimizerKind::Adam => {
+                    let (b1, b2, eps) = (0.9f64, 0.999f64, 1e-8);
+                    let m = ((&self.m[i] * b1)? + (g * (1.0 - b1))?)?;
+                    let v = ((&self.v[i] * b2)? + (g.sqr()? * (1.0 - b2))?)?;
+                    let mh = (&m / (1.0 - b1.powi(t)))?;
+                    let vh = (&v / (1.0 - b2.powi(t)))?;
+                    let upd = (mh / (vh.sqrt()? + eps)?)?;
+                    p.set(&(p.as_tensor() - (upd * lr)?)?)?;
+                    self.m[i] = m;
+                    self.v[i] = v;
+                }
+            }
+        }
+        Ok(())
+    }
+
+    /// Saves the moments (safetensors) to `path`.
+    pub fn save(&self, path: &Path) -> Result<()> {
+        let mut map: HashMap<String, Tensor> = HashMap::new();
+        for (i, (name, _)) in self.params.iter().enumerate() {
+            map.insert(format!("{name}.m"), self.m[i].clone());
+            map.insert(format!("{name}.v"), self.v[i].clone());
+        }
+        map.insert(
+            "__steps".into(),
+            Tensor::new(&[self.steps as f32], &candle_core::Device::Cpu)?,
+        );
+        candle_core::safetensors::save(&map, path)
+            .with_context(|| format!("writing optimiser state {}", path.display()))
+    }
+
+    pub fn load(&mut self, path: &Path) -> Result<()> {
+        let map = candle_core::safetensors::load(path, &candle_core::Device::Cpu)
+            .with_context(|| format!("reading optimiser state {}", path.display()))?;
+        for (i, (name, p)) in self.params.iter().enumerate() {
+            for (suffix, slot) in [("m", &mut self.m[i]), ("v", &mut self.v[i])] {
+                let t = map
+                    .get(&format!("{name}.{suffix}"))
+                    .with_context(|| format!("{}: no state for {name}", path.display()))?;
+                anyhow::ensure!(
+                    t.dims() == p.dims(),
+                    "{}: state of {name} has shape {:?}, the parameter {:?}",
+                    path.display(),
+                    t.dims(),
+                    p.dims()
+                );
+                *slot = t.to_dtype(p.dtype())?;
+            }
+        }
+        if let Some(s) = map.get("__steps") {
+            self.steps = s.to_vec1::<f32>()?[0] as u64;
+        }
+        Ok(())
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use candle_core::Device;
+
+    /// Both rules minimise a quadratic, and a saved-and-loaded optimiser continues identically.
+    #[test]
+    fn minimises_and_resumes_exactly() {
+        for kind in [OptimizerKind::RmsProp, OptimizerKind::Adam] {
+            let dev = Device::Cpu;
+            let make = || Var::from_tensor(&Tensor::new(&[3.0f32, -2.0], &dev).unwrap()).unwrap();
+            let run = |opt: &mut Optimizer, x: &Var, n: usize| {
+                for _ in 0..n {
+                    let l = x.as_tensor().sqr().unwrap().sum_all().unwrap();
+                    opt.backward_step(&l, 0.05).unwrap();
+                }
+            };
+            let x = make();
+            let mut o = Optimizer::new(kind, vec![("x".into(), x.clone())]).unwrap();
+            run(&mut o, &x, 200);
+            let v = x.as_tensor().to_vec1::<f32>().unwrap();
+            assert!(v.iter().all(|a| a.abs() < 0.2), "{kind:?}: {v:?}");
+            // Resume: 10 steps, save, load into a fresh optimiser, 10 more == 20 straight.
+            let (a, b) = (make(), make());
+            let mut oa = Optimizer::new(kind, vec![("x".into(), a.clone())]).unwrap();
+            run(&mut oa, &a, 20);
+            let mut ob = Optimizer::new(kind, vec![("x".into(), b.clone())]).unwrap();
+            run(&mut ob, &b, 10);
+            let dir = tempfile::tempdir().unwrap();
+            ob.save(&dir.path().join("o.safetensors")).unwrap();
+            let mut oc = Optimizer::new(kind, vec![("x".into(), b.clone())]).unwrap();
+            oc.load(&dir.path().join("o.safetensors")).unwrap();
+            run(&mut oc, &b, 10);
+            assert_eq!(
+                a.as_tensor().to_vec1::<f32>().unwrap(),
+                b.as_tensor().to_vec1::<f32>().unwrap()
+            );
+        }
+    }
+}

@@ -1,0 +1,234 @@
+//! Test-time pose refinement (no labels): starting from CP-Net's estimate, a few Levenberg-Marquardt
+//! iterations on the same cues the reprojection loss compares (RGB, depth, vertical edges), with
+//! Huber weights, over the three planar pose parameters. This is direct RGB-D odometry seeded by
+//! the network: the network supplies a start inside the basin, the photometric alignment the
+//! sub-pixel precision. Plain Rust on the cue images; one pair per rayon task.
+
+use super::cues::CUE_CHANNELS;
+use sim::render::Intrinsics;
+
+#[derive(Clone, Debug, PartialEq)]
+pub struct RefineConfig {
+    pub iters: usize,
+    /// Weight of the depth residual (m) against the RGB residuals (0-1 units).
+    pub depth_weight: f32,
+    pub edge_weight: f32,
+    /// Huber threshold of the weighted residuals.
+    pub huber: f32,
+    pub min_depth_m: f32,
+}
+
+impl Default for RefineConfig {
+    fn default() -> Self {
+        Self {
+            iters: 10,
+            depth_weight: 1.0,
+            edge_weight: 1.0,
+            huber: 0.05,
+            min_depth_m: 0.1,
+        }
+    }
+}
+
+/// Residual channels per pixel: RGB (3), depth (1), edges (3).
+const R: usize = 7;
+
+struct Pair<'a> {
+    a: &'a [f32],
+    b: &'a [f32],
+    w: usize,
+    h: usize,
+    intr: Intrinsics,
+}
+
+#[inline]
+fn sample(plane: &[f32], w: usize, h: usize, u: f32, v: f32) -> f32 {
+    let (u0, v0) = (u.floor(), v.floor());
+    let (fu, fv) = (u - u0, v - v0);
+    let (x0, y0) = (u0 as usize, v0 as usize);
+    let x1 = (x0 + 1).min(w - 1);
+    let y1 = (y0 + 1).min(h - 1);
+    let p = |x: usize, y: usize| plane[y * w + x];
+    (1.0 - fv) * ((1.0 - fu) * p(x0, y0) + fu * p(x1, y0))
+        + fv * ((1.0 - fu) * p(x0, y1) + fu * p(x1, y1))
+}
+
+impl Pair<'_> {
+    /// Residuals of pixel `k` of `a` at pose `m` (b's pose in a's frame), or None when invalid.
+    fn residual(&self, k: usize, m: [f32; 3], cfg: &RefineConfig) -> Option<[f32; R]> {
+        let (w, h) = (self.w, self.h);
+        let n = w * h;
+        let d = self.a[3 * n + k];
+        if d < cfg.min_depth_m {
+            return None;
+        }
+        let (i, j) = ((k % w) as f32 + 0.5, (k / w) as f32 + 0.5);
+        let x = (i - self.intr.cx) / self.intr.fx * d;
+        let y = -(j - self.intr.cy) / self.intr.fy * d;
+        let (qx, qz) = (x - m[0], -d - m[1]);
+        let (c, s) = (m[2].cos(), m[2].sin());
+        let xs = c * qx - s * qz;
+        let zs = s * qx + c * qz;
+        let ds = -zs;
+        if ds < 0.05 {
+            return None;
+        }
+        let u = self.intr.cx + self.intr.fx * xs / ds - 0.5;
+        let v = self.intr.cy - self.intr.fy * y / ds - 0.5;
+        if !(0.0..=(w - 1) as f32).contains(&u) || !(0.0..=(h - 1) as f32).contains(&v) {
+            return None;
+        }
+        let db = sample(&self.b[3 * n..4 * n], w, h, u, v);
+        if db < cfg.min_depth_m {
+            return None;
+        }
+        let mut r = [0f32; R];
+        for ch in 0..3 {
+            r[ch] = sample(&self.b[ch * n..(ch + 1) * n], w, h, u, v) - self.a[ch * n + k];
+        }
+        r[3] = cfg.depth_weight * (db - ds);
+        for ch in 4..7 {
+            r[ch] = cfg.edge_weight
+                * (sample(&self.b[ch * n..(ch + 1) * n], w, h, u, v) - self.a[ch * n + k]);
+        }
+        Some(r)
+    }
+
+    fn huber_w(&self, r: f32, cfg: &RefineConfig) -> f32 {
+        let a = r.abs();
+        if a <= cfg.huber {
+            1.0
+        } else {
+            cfg.huber / a
+        }
+    }
+
+    fn cost(&self, m: [f32; 3], cfg: &RefineConfig) -> (f64, usize) {
+        let mut c = 0f64;
+        let mut count = 0;
+        for k in 0..self.w * self.h {
+            if let Some(r) = self.residual(k, m, cfg) {
+                count += 1;
+                for v in r {
+                    let a = v.abs();
+                    c += if a <= cfg.huber {
+                        0.5 * a * a
+                    } else {
+                        cfg.huber * (a - 0.5 * cfg.huber)
+                    } as f64;
+                }
+            }
+        }
+        (c, count)
+    }
+}
+
+/// Refines one pose estimate `init` of frame b relative to frame a; `a`, `b` are cue images
+/// (CUE_CHANNELS, H, W). Returns `init` unchanged if no step lowers the robust cost.
+pub fn refine_pose(
+    a: &[f32],
+    b: &[f32],
+    w: usize,
+    h: usize,
+    intr: Intrinsics,
+    init: [f32; 3],
+    cfg: &RefineConfig,
+) -> [f32; 3] {
+    assert_eq!(a.len(), CUE_CHANNELS * w * h);
+    let pair = Pair { a, b, w, h, intr };
+    let mut m = init;
+    let (c0, count) = pair.cost(m, cfg);
+    if count < 32 {
+        return init;
+    }
+    // Mean robust cost per valid pixel (the valid set shifts a little with the pose).
+    let mut mean = c0 / count as f64;
+    let mut lambda = 1e-3f64;
+    let eps = [1e-3f32, 1e-3, 1e-3];
+    for _ in 0..cfg.iters {
+        // Normal equations from central-difference Jacobians of the residuals.
+        let mut jtj = [[0f64; 3]; 3];
+        let mut jtr = [0f64; 3];
+        for k in 0..w * h {
+            let Some(r0) = pair.residual(k, m, cfg) else {
+                continue;
+            };
+            let mut jac = [[0f32; 3]; R];
+            let mut ok = true;
+            for p in 0..3 {
+                let (mut mp, mut mm) = (m, m);
+                mp[p] += eps[p];
+                mm[p] -= eps[p];
+                match (pair.residual(k, mp, cfg), pair.residual(k, mm, cfg)) {
+                    (Some(rp), Some(rm)) => {
+                        for c in 0..R {
+                            jac[c][p] = (rp[c] - rm[c]) / (2.0 * eps[p]);
+                        }
+                    }
+                    _ => ok = false,
+                }
+            }
+            if !ok {
+                continue;
+            }
+            for c in 0..R {
+                let wgt = pair.huber_w(r0[c], cfg) as f64;
+                for p in 0..3 {
+                    jtr[p] += wgt * jac[c][p] as f64 * r0[c] as f64;
+                    for q in 0..3 {
+                        jtj[p][q] += wgt * jac[c][p] as f64 * jac[c][q] as f64;
+                    }
+                }
+            }
+        }
+        let mut improved = false;
+        for _ in 0..5 {
+            let mut a = jtj;
+            for (p, row) in a.iter_mut().enumerate() {
+                row[p] += lambda * (jtj[p][p] + 1e-9);
+            }
+            let Some(delta) = solve3(a, [-jtr[0], -jtr[1], -jtr[2]]) else {
+                break;
+            };
+            let cand = [
+                m[0] + delta[0] as f32,
+                m[1] + delta[1] as f32,
+                m[2] + delta[2] as f32,
+            ];
+            let (c, n) = pair.cost(cand, cfg);
+            if n >= 32 && c / (n as f64) <= mean {
+                m = cand;
+                mean = c / n as f64;
+                lambda = (lambda * 0.3).max(1e-7);
+                improved = true;
+                break;
+            }
+            lambda *= 10.0;
+        }
+        if !improved {
+            break;
+        }
+    }
+    m
+}
+
+fn solve3(a: [[f64; 3]; 3], b: [f64; 3]) -> Option<[f64; 3]> {
+    let det = |m: &[[f64; 3]; 3]| {
+        m[0][0] * (m[1][1] * m[2][2] - m[1][2] * m[2][1])
+            - m[0][1] * (m[1][0] * m[2][2] - m[1][2] * m[2][0])
+            + m[0][2] * (m[1][0] * m[2][1] - m[1][1] * m[2][0])
+    };
+    let d = det(&a);
+    if d.abs() < 1e-30 || !d.is_finite() {
+        return None;
+    }
+    let mut x = [0f64; 3];
+    for (i, xi) in x.iter_mut().enumerate() {
+        let mut m = a;
+        for r in 0..3 {
+            m[r][i] = b[r];
+        }
+        *xi = det(&m) / d;
+    }
+    Some(x)
+}

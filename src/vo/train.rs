@@ -1,0 +1,518 @@
+//! `uvonav train-vo`: stage I training. One step takes a batch of triples (t-1, t, t+1), runs
+//! CP-Net on the pairs (t-1, t) and (t, t+1) in one batch, warps both neighbours into t with the
+//! predicted poses and minimises the reprojection loss (or, for the labelled supervised baseline
+//! only, the L1 error against the true poses).
+//!
+//! A run folder holds the resolved config, checkpoints (`model-<step>.safetensors` with the
+//! optimiser state beside it, committed by `state.json`, written last), `losses.csv` and
+//! `loss.png`. Starting again on the same folder resumes from the last checkpoint.
+
+use super::config::{Supervision, VoConfig};
+use super::data::{make_batch, Batch, VoData};
+use super::geometry::{MotionBatch, PixelRays};
+use super::loss::{cue_pyramid, reprojection_loss, LossConfig, Source};
+use super::net::{CpNet, NetConfig};
+use super::optim::Optimizer;
+use crate::dataset::format::write_atomic;
+use crate::progress::Progress;
+use anyhow::{bail, Context, Result};
+use candle_core::{DType, Device, Tensor};
+use candle_nn::{VarBuilder, VarMap};
+use serde::{Deserialize, Serialize};
+use sim::rng::Rng;
+use std::io::Write;
+use std::path::{Path, PathBuf};
+use std::time::Instant;
+
+/// A fresh network and its parameters.
+pub fn build_net(cfg: &NetConfig, dev: &Device) -> Result<(VarMap, CpNet)> {
+    let vm = VarMap::new();
+    let vb = VarBuilder::from_varmap(&vm, DType::F32, dev);
+    let net = CpNet::new(vb, cfg)?;
+    Ok((vm, net))
+}
+
+/// Loads weights saved by training (safetensors) into a network built from `cfg`.
+pub fn load_net(cfg: &NetConfig, weights: &Path, dev: &Device) -> Result<(VarMap, CpNet)> {
+    let (mut vm, net) = build_net(cfg, dev)?;
+    vm.load(weights)
+        .with_context(|| format!("loading VO weights {}", weights.display()))?;
+    Ok((vm, net))
+}
+
+/// What one step measured besides the loss.
+#[derive(Clone, Copy, Debug, Default)]
+pub struct StepStats {
+    pub loss: f32,
+    pub valid_fraction: f32,
+    pub automasked_fraction: f32,
+}
+
+/// The loss of one batch (before backward).
+pub fn step_loss(
+    net: &CpNet,
+    batch: &Batch,
+    rays: &[PixelRays],
+    loss_cfg: &LossConfig,
+    supervision: Supervision,
+    tie_noise: &Tensor,
+) -> Result<(Tensor, StepStats)> {
+    let b = batch.mid.dim(0)?;
+    let out = net.forward(&batch.input)?;
+    let part = |t: &Tensor, start: usize| t.narrow(0, start, b);
+    let half = |start: usize| -> candle_core::Result<MotionBatch> {
+        Ok(MotionBatch {
+            dx: part(&out.motion.dx, start)?,
+            dz: part(&out.motion.dz, start)?,
+            dyaw: part(&out.motion.dyaw, start)?,
+        })
+    };
+    // (t-1 -> t) is t's pose in t-1's frame; the source t-1 in t's frame is its inverse.
+    let (prev_to_mid, mid_to_next) = (half(0)?, half(b)?);
+    match supervision {
+        Supervision::Photometric => {
+            let (inv_prev, next) = (prev_to_mid.inverse()?, mid_to_next);
+            let levels = rays.len().min(loss_cfg.scales.max(1));
+            let pyr = |t: &Tensor| cue_pyramid(t, levels);
+            let (prev, mid, nextc) = (pyr(&batch.prev)?, pyr(&batch.mid)?, pyr(&batch.next)?);
+            let mut total: Option<Tensor> = None;
+            let mut stats = StepStats::default();
+            for l in 0..mid.len() {
+                let sources = [
+                    Source {
+                        cues: &prev[l],
+                        pose_in_target: inv_prev.clone(),
+                    },
+                    Source {
+                        cues: &nextc[l],
+                        pose_in_target: next.clone(),
+                    },
+                ];
+                let (_, _, h, w) = mid[l].dims4()?;
+                let noise_l = if l == 0 {
+                    tie_noise.clone()
+                } else {
+                    tie_noise.narrow(2, 0, h)?.narrow(3, 0, w)?.contiguous()?
+                };
+                let out = reprojection_loss(&rays[l], &mid[l], &sources, loss_cfg, &noise_l)?;
+                if l == 0 {
+                    stats.valid_fraction = out.valid_fraction;
+                    stats.automasked_fraction = out.automasked_fraction;
+                }
+                total = Some(match total {
+                    None => out.loss,
+                    Some(t) => (t + out.loss)?,
+                });
+            }
+            let loss = (total.expect("at least one level") / mid.len() as f64)?;
+            stats.loss = loss.to_scalar::<f32>()?;
+            Ok((loss, stats))
+        }
+        Supervision::SupervisedBaseline => {
+            let Some((a, c)) = &batch.true_motions else {
+                bail!("the supervised baseline needs the dataset's pose files");
+            };
+            let dev = batch.mid.device();
+            let truth =
+                MotionBatch::from_rows(&[a.as_slice(), c.as_slice()].concat(), DType::F32, dev)?;
+            let l1 = |p: &Tensor, t: &Tensor| (p - t)?.abs()?.mean_all();
+            let m = &out.motion;
+            let loss =
+                ((l1(&m.dx, &truth.dx)? + l1(&m.dz, &truth.dz)?)? + l1(&m.dyaw, &truth.dyaw)?)?;
+            let stats = StepStats {
+                loss: loss.to_scalar::<f32>()?,
+                valid_fraction: 1.0,
+                automasked_fraction: 0.0,
+            };
+            Ok((loss, stats))
+        }
+    }
+}
+
+/// The rays of each level of the loss pyramid (see `loss::cue_pyramid`).
+pub fn pyramid_rays(
+    w: usize,
+    h: usize,
+    hfov_deg: f32,
+    scales: usize,
+    dev: &Device,
+) -> Result<Vec<PixelRays>> {
+    let mut out = Vec::new();
+    let (mut w, mut h) = (w, h);
+    for l in 0..scales.max(1) {
+        if l > 0 && (h < 8 || w < 8) {
+            break;
+        }
+        out.push(PixelRays::new(w, h, hfov_deg, DType::F32, dev)?);
+        (w, h) = (w / 2, h / 2);
+    }
+    Ok(out)
+}
+
+/// Uniform noise in [0, 1e-5) for the auto-masking tie break, from the step's own stream.
+pub fn tie_noise(
+    seed: u64,
+    step: u64,
+    b: usize,
+    h: usize,
+    w: usize,
+    dev: &Device,
+) -> Result<Tensor> {
+    let mut rng = Rng::derive(seed ^ 0x7469_6573, step);
+    let v: Vec<f32> = (0..b * h * w)
+        .map(|_| (rng.uniform() * 1e-5) as f32)
+        .collect();
+    Ok(Tensor::from_vec(v, (b, 1, h, w), dev)?)
+}
+
+/// The committed progress of a run.
+#[derive(Clone, Debug, Default, Serialize, Deserialize)]
+pub struct RunState {
+    pub epoch: usize,
+    /// Steps done inside `epoch`.
+    pub step_in_epoch: usize,
+    pub global_step: u64,
+    pub samples: u64,
+    pub elapsed_s: f64,
+    pub model_file: String,
+    pub optim_file: String,
+    pub last_loss: f32,
+}
+
+/// Options of one invocation (not part of the run's config).
+#[derive(Clone, Debug, Default)]
+pub struct RunOptions {
+    /// Stop after this many steps in this invocation (the run stays resumable).
+    pub max_steps: Option<u64>,
+    pub quiet: bool,
+}
+
+pub struct RunSummary {
+    pub state: RunState,
+    pub finished: bool,
+    pub out: PathBuf,
+}
+
+const CSV_HEADER: &str = "step,epoch,loss,valid_fraction,automasked_fraction,lr,samples_per_s";
+
+/// The triples of `epoch` in their shuffled order (deterministic from the seed).
+fn epoch_order(n: usize, cfg: &VoConfig, epoch: usize) -> Vec<usize> {
+    let mut idx: Vec<usize> = (0..n).collect();
+    let mut rng = Rng::derive(cfg.train.seed, 1_000 + epoch as u64);
+    for i in (1..n).rev() {
+        idx.swap(i, rng.below(i + 1));
+    }
+    idx.truncate(cfg.train.samples_per_epoch.unwrap_or(n).min(n));
+    idx
+}
+
+fn lr_at(cfg: &VoConfig, epoch: usize) -> f64 {
+    let t = &cfg.train;
+    if epoch + t.lr_decay_last_epochs >= t.epochs && t.lr_decay_last_epochs > 0 {
+        t.lr * t.lr_decay
+    } else {
+        t.lr
+    }
+}
+
+/// Trains (or resumes) the run `cfg` describes.
+pub fn run(cfg: &VoConfig, opts: &RunOptions) -> Result<RunSummary> {
+    let out = cfg.out.clone();
+    std::fs::create_dir_all(&out)
+        .with_context(|| format!("creating run folder {}", out.display()))?;
+    let cfg_path = out.join("config.toml");
+    let state_path = out.join("state.json");
+    let resolved = cfg.to_toml();
+    let previous: Option<RunState> = if state_path.exists() {
+        let old = VoConfig::load(&cfg_path)?;
+        if &old != cfg {
+            bail!(
+                "{} holds a run with a different config ({}); use another `out` or delete the folder",
+                out.display(),
+                cfg_path.display()
+            );
+        }
+        let s = std::fs::read_to_string(&state_path)?;
+        Some(
+            serde_json::from_str(&s)
+                .with_context(|| format!("parsing {}", state_path.display()))?,
+        )
+    } else {
+        write_atomic(&cfg_path, resolved.as_bytes())?;
+        None
+    };
+
+    let dev = Device::Cpu;
+    let with_poses = cfg.train.supervision == Supervision::SupervisedBaseline;
+    let t0 = Instant::now();
+    let data = VoData::load(&cfg.dataset, with_poses, cfg.train.max_chunks)?;
+    anyhow::ensure!(
+        !data.triples.is_empty(),
+        "dataset {} has no frame triples (t-1, t, t+1)",
+        cfg.dataset.display()
+    );
+    if !opts.quiet {
+        eprintln!(
+            "train-vo: {} triples of {}x{} from {} in {:.1} s; supervision {}",
+            data.triples.len(),
+            data.width,
+            data.height,
+            cfg.dataset.display(),
+            t0.elapsed().as_secs_f64(),
+            match cfg.train.supervision {
+                Supervision::Photometric => "photometric (no pose labels)",
+                Supervision::SupervisedBaseline => "SUPERVISED BASELINE (true poses)",
+            }
+        );
+    }
+    let meta = super::eval::WeightsMeta {
+        width: data.width,
+        height: data.height,
+        hfov_deg: data.hfov_deg(),
+    };
+    write_atomic(
+        &out.join("meta.json"),
+        serde_json::to_string_pretty(&meta)?.as_bytes(),
+    )?;
+    let rays = pyramid_rays(
+        data.width,
+        data.height,
+        data.hfov_deg(),
+        cfg.loss.scales,
+        &dev,
+    )?;
+    let (vm, net) = build_net(&cfg.model, &dev)?;
+    let params: Vec<(String, candle_core::Var)> = vm
+        .data()
+        .lock()
+        .unwrap()
+        .iter()
+        .map(|(k, v)| (k.clone(), v.clone()))
+        .collect();
+    let mut opt = Optimizer::new(cfg.train.optimizer, params)?;
+    let mut vm = vm;
+    let mut state = RunState::default();
+    if let Some(s) = previous {
+        vm.load(out.join(&s.model_file))
+            .with_context(|| format!("resuming from {}", out.join(&s.model_file).display()))?;
+        opt.load(&out.join(&s.optim_file))?;
+        state = s;
+        if !opts.quiet {
+            eprintln!(
+                "train-vo: resuming at epoch {} step {} (global step {})",
+                state.epoch, state.step_in_epoch, state.global_step
+            );
+        }
+    }
+    let csv_path = out.join("losses.csv");
+    let mut rows = read_csv_rows(&csv_path, state.global_step)?;
+    let mut csv = String::new();
+    csv.push_str(CSV_HEADER);
+    csv.push('\n');
+    for r in &rows {
+        csv.push_str(&r.line);
+        csv.push('\n');
+    }
+    write_atomic(&csv_path, csv.as_bytes())?;
+    let mut csv = std::fs::OpenOptions::new().append(true).open(&csv_path)?;
+
+    let b = cfg.train.batch;
+    let steps_per_epoch = epoch_order(data.triples.len(), cfg, 0).len() / b;
+    anyhow::ensure!(
+        steps_per_epoch > 0,
+        "fewer triples per epoch than one batch of {b}"
+    );
+    let total_steps = steps_per_epoch * cfg.train.epochs;
+    let mut progress = Progress::new("steps", total_steps);
+    let mut this_call = 0u64;
+    let run_start = Instant::now();
+    let elapsed_before = state.elapsed_s;
+    let mut window = (Instant::now(), 0usize);
+    let mut rate = 0.0f64;
+    while state.epoch < cfg.train.epochs {
+        let order = epoch_order(data.triples.len(), cfg, state.epoch);
+        let lr = lr_at(cfg, state.epoch);
+        while state.step_in_epoch < steps_per_epoch {
+            if opts.max_steps.is_some_and(|m| this_call >= m) {
+                checkpoint(
+                    &out,
+                    &vm,
+                    &opt,
+                    &mut state,
+                    elapsed_before + run_start.elapsed().as_secs_f64(),
+                    &rows,
+                )?;
+                if !opts.quiet {
+                    progress.finish(state.global_step as usize);
+                }
+                return Ok(RunSummary {
+                    state,
+                    finished: false,
+                    out,
+                });
+            }
+            let s = state.step_in_epoch;
+            let triples: Vec<usize> = order[s * b..(s + 1) * b]
+                .iter()
+                .map(|&i| data.triples[i])
+                .collect();
+            let batch = make_batch(&data, &triples, cfg.model.input, cfg.loss.edge_sigma, &dev)?;
+            let noise = tie_noise(
+                cfg.train.seed,
+                state.global_step,
+                b,
+                data.height,
+                data.width,
+                &dev,
+            )?;
+            let (loss, stats) = step_loss(
+                &net,
+                &batch,
+                &rays,
+                &cfg.loss,
+                cfg.train.supervision,
+                &noise,
+            )?;
+            if !stats.loss.is_finite() {
+                bail!(
+                    "loss is {} at step {}; stopping (the last checkpoint is intact)",
+                    stats.loss,
+                    state.global_step
+                );
+            }
+            opt.backward_step(&loss, lr)?;
+            state.step_in_epoch += 1;
+            state.global_step += 1;
+            state.samples += b as u64;
+            state.last_loss = stats.loss;
+            this_call += 1;
+            window.1 += b;
+            let dt = window.0.elapsed().as_secs_f64();
+            if dt > 5.0 || rate == 0.0 {
+                rate = window.1 as f64 / dt.max(1e-9);
+                window = (Instant::now(), 0);
+            }
+            let line = format!(
+                "{},{},{:.6},{:.4},{:.4},{:e},{:.2}",
+                state.global_step,
+                state.epoch,
+                stats.loss,
+                stats.valid_fraction,
+                stats.automasked_fraction,
+                lr,
+                rate
+            );
+            writeln!(csv, "{line}")?;
+            rows.push(CsvRow {
+                step: state.global_step,
+                loss: stats.loss,
+                line,
+            });
+            if !opts.quiet {
+                progress.set_message(format!(
+                    "epoch {} | loss {:.4} | {rate:.1} samples/s",
+                    state.epoch, stats.loss
+                ));
+                progress.update(state.global_step as usize);
+            }
+            if state.global_step % cfg.train.checkpoint_every as u64 == 0 {
+                checkpoint(
+                    &out,
+                    &vm,
+                    &opt,
+                    &mut state,
+                    elapsed_before + run_start.elapsed().as_secs_f64(),
+                    &rows,
+                )?;
+            }
+        }
+        state.epoch += 1;
+        state.step_in_epoch = 0;
+        checkpoint(
+            &out,
+            &vm,
+            &opt,
+            &mut state,
+            elapsed_before + run_start.elapsed().as_secs_f64(),
+            &rows,
+        )?;
+    }
+    // The finished weights under a stable name.
+    std::fs::copy(out.join(&state.model_file), out.join("model.safetensors"))?;
+    if !opts.quiet {
+        progress.finish(state.global_step as usize);
+    }
+    Ok(RunSummary {
+        state,
+        finished: true,
+        out,
+    })
+}
+
+struct CsvRow {
+    step: u64,
+    loss: f32,
+    line: String,
+}
+
+/// The rows of an existing loss CSV up to `upto` (later rows belong to steps a kill undid).
+fn read_csv_rows(path: &Path, upto: u64) -> Result<Vec<CsvRow>> {
+    let Ok(text) = std::fs::read_to_string(path) else {
+        return Ok(vec![]);
+    };
+    let mut rows = Vec::new();
+    for line in text.lines().skip(1) {
+        let mut f = line.split(',');
+        let (Some(step), _, Some(loss)) = (f.next(), f.next(), f.next()) else {
+            continue;
+        };
+        let (Ok(step), Ok(loss)) = (step.parse::<u64>(), loss.parse::<f32>()) else {
+            continue;
+        };
+        if step <= upto {
+            rows.push(CsvRow {
+                step,
+                loss,
+                line: line.to_string(),
+            });
+        }
+    }
+    Ok(rows)
+}
+
+fn checkpoint(
+    out: &Path,
+    vm: &VarMap,
+    opt: &Optimizer,
+    state: &mut RunState,
+    elapsed_s: f64,
+    rows: &[CsvRow],
+) -> Result<()> {
+    let old = (state.model_file.clone(), state.optim_file.clone());
+    let model_file = format!("model-{:08}.safetensors", state.global_step);
+    let optim_file = format!("optim-{:08}.safetensors", state.global_step);
+    if model_file == old.0 {
+        return Ok(());
+    }
+    let tmp = out.join(format!("{model_file}.tmp"));
+    vm.save(&tmp)?;
+    std::fs::rename(&tmp, out.join(&model_file))?;
+    let tmp = out.join(format!("{optim_file}.tmp"));
+    opt.save(&tmp)?;
+    std::fs::rename(&tmp, out.join(&optim_file))?;
+    state.model_file = model_file;
+    state.optim_file = optim_file;
+    state.elapsed_s = elapsed_s;
+    write_atomic(
+        &out.join("state.json"),
+        serde_json::to_string_pretty(state)?.as_bytes(),
+    )?;
+    for f in [old.0, old.1] {
+        if !f.is_empty() {
+            std::fs::remove_file(out.join(f)).ok();
+        }
+    }
+    let pts: Vec<(f32, f32)> = rows.iter().map(|r| (r.step as f32, r.loss)).collect();
+    crate::viz::plot_curve(&pts, 800, 400, &out.join("loss.png")).ok();
+    Ok(())
+}

@@ -1,0 +1,251 @@
+//! Stage I end to end on rendered data: a tiny dataset from the real generator, the reprojection
+//! loss against the true motion, its gradient with respect to the pose, identity warps, and
+//! unsupervised training with the pose files deleted.
+
+use candle_core::{DType, Device, Tensor, Var};
+use std::path::{Path, PathBuf};
+use uvonav::dataset::generate::{generate, GenConfig, Shard};
+use uvonav::vo::config::VoConfig;
+use uvonav::vo::cues::CueSet;
+use uvonav::vo::data::{make_batch, VoData};
+use uvonav::vo::geometry::{MotionBatch, PixelRays};
+use uvonav::vo::loss::{reprojection_loss, LossConfig, Source};
+
+/// A small rendered dataset (val scenes, 64x48), made once per test process.
+fn tiny_dataset() -> PathBuf {
+    static DIR: std::sync::OnceLock<PathBuf> = std::sync::OnceLock::new();
+    DIR.get_or_init(|| {
+        let dir = std::env::temp_dir().join(format!("uvonav-vo-test-{}", std::process::id()));
+        let cfg = GenConfig {
+            steps: 120,
+            split: "val".into(),
+            width: 64,
+            height: 48,
+            trajectories_per_chunk: 8,
+            ..Default::default()
+        };
+        generate(
+            &dir,
+            &cfg,
+            Shard { index: 0, count: 1 },
+            |i| {
+                Ok(sim::scene::apartment::split_scene(
+                    sim::scene::apartment::Split::Val,
+                    i,
+                )?)
+            },
+            2,
+        )
+        .unwrap()
+        .unwrap();
+        dir
+    })
+    .clone()
+}
+
+fn scalar(t: &Tensor) -> f64 {
+    t.to_dtype(DType::F64)
+        .unwrap()
+        .sum_all()
+        .unwrap()
+        .to_scalar::<f64>()
+        .unwrap()
+}
+
+/// The loss of the (t, t+1) pair of triple `k` with the source pose set to `m`.
+fn pair_loss(data: &VoData, k: usize, m: [f32; 3], cfg: &LossConfig) -> f64 {
+    let dev = Device::Cpu;
+    let batch = make_batch(data, &data.triples[k..k + 1], CueSet::Rgbd, 1.0, &dev).unwrap();
+    let rays = PixelRays::new(data.width, data.height, data.hfov_deg(), DType::F32, &dev).unwrap();
+    let noise = Tensor::zeros((1, 1, data.height, data.width), DType::F32, &dev).unwrap();
+    let src = [Source {
+        cues: &batch.next,
+        pose_in_target: MotionBatch::from_rows(&[m], DType::F32, &dev).unwrap(),
+    }];
+    let no_mask = LossConfig {
+        automask: false,
+        ..cfg.clone()
+    };
+    scalar(
+        &reprojection_loss(&rays, &batch.mid, &src, &no_mask, &noise)
+            .unwrap()
+            .loss,
+    )
+}
+
+/// Triples whose second step moved forward or turned by a clear amount.
+fn moving_triples(data: &VoData) -> Vec<usize> {
+    (0..data.triples.len())
+        .filter(|&k| {
+            let m = data.true_motion(data.triples[k] + 1).unwrap();
+            m[1] < -0.15 || m[2].abs() > 0.15
+        })
+        .collect()
+}
+
+#[test]
+fn loss_is_lowest_at_the_true_pose() {
+    let data = VoData::load(&tiny_dataset(), true, None).unwrap();
+    let cfg = LossConfig::default();
+    let ks = moving_triples(&data);
+    assert!(ks.len() >= 5, "only {} moving triples", ks.len());
+    for &k in ks.iter().take(5) {
+        let truth = data.true_motion(data.triples[k] + 1).unwrap();
+        let at_truth = pair_loss(&data, k, truth, &cfg);
+        // A grid over yaw and forward around the truth (lateral held at its true value).
+        let mut best = (f64::INFINITY, 0.0f32, 0.0f32);
+        for iy in -6..=6 {
+            for iz in -6..=6 {
+                let (dyaw, dz) = (iy as f32 * 0.02, iz as f32 * 0.03);
+                let l = pair_loss(&data, k, [truth[0], truth[1] + dz, truth[2] + dyaw], &cfg);
+                if l < best.0 {
+                    best = (l, dyaw, dz);
+                }
+            }
+        }
+        assert!(
+            best.1.abs() <= 0.021 && best.2.abs() <= 0.031,
+            "triple {k}: truth {truth:?} loss {at_truth:.5}, grid minimum {:.5} at offset yaw {} forward {}",
+            best.0,
+            best.1,
+            best.2
+        );
+        // And the identity (no motion) is clearly worse than the truth.
+        assert!(pair_loss(&data, k, [0.0, 0.0, 0.0], &cfg) > at_truth * 1.2);
+    }
+}
+
+#[test]
+fn loss_gradient_wrt_pose_matches_finite_differences() {
+    let data = VoData::load(&tiny_dataset(), true, None).unwrap();
+    let k = moving_triples(&data)[0];
+    let dev = Device::Cpu;
+    let batch = make_batch(&data, &data.triples[k..k + 1], CueSet::Rgbd, 1.0, &dev).unwrap();
+    let to64 = |t: &Tensor| t.to_dtype(DType::F64).unwrap();
+    let (mid, next) = (to64(&batch.mid), to64(&batch.next));
+    let rays = PixelRays::new(data.width, data.height, data.hfov_deg(), DType::F64, &dev).unwrap();
+    let noise = Tensor::zeros((1, 1, data.height, data.width), DType::F64, &dev).unwrap();
+    let cfg = LossConfig {
+        automask: false,
+        ..Default::default()
+    };
+    let truth = data.true_motion(data.triples[k] + 1).unwrap();
+    // Evaluate off the optimum so the gradient is not ~0.
+    let p0 = [
+        truth[0] as f64 + 0.02,
+        truth[1] as f64 - 0.03,
+        truth[2] as f64 + 0.02,
+    ];
+    let loss_at = |p: [f64; 3]| -> (Tensor, [Var; 3]) {
+        let vars = p.map(|v| Var::from_tensor(&Tensor::new(&[v], &dev).unwrap()).unwrap());
+        let m = MotionBatch {
+            dx: vars[0].as_tensor().clone(),
+            dz: vars[1].as_tensor().clone(),
+            dyaw: vars[2].as_tensor().clone(),
+        };
+        let src = [Source {
+            cues: &next,
+            pose_in_target: m,
+        }];
+        (
+            reprojection_loss(&rays, &mid, &src, &cfg, &noise)
+                .unwrap()
+                .loss,
+            vars,
+        )
+    };
+    let (l, vars) = loss_at(p0);
+    let g = l.backward().unwrap();
+    for i in 0..3 {
+        let an = scalar(g.get(vars[i].as_tensor()).unwrap());
+        let eps = 1e-5;
+        let (mut a, mut b) = (p0, p0);
+        a[i] += eps;
+        b[i] -= eps;
+        let num = (scalar(&loss_at(a).0) - scalar(&loss_at(b).0)) / (2.0 * eps);
+        // The bilinear kinks and the validity mask make the loss piecewise smooth; at 1e-5 few
+        // pixels cross a kink, so the two agree closely.
+        assert!(
+            (an - num).abs() <= 1e-3 * num.abs().max(1e-2),
+            "component {i}: autograd {an} vs finite difference {num}"
+        );
+    }
+}
+
+#[test]
+fn identity_pose_warps_a_frame_onto_itself() {
+    let data = VoData::load(&tiny_dataset(), false, None).unwrap();
+    let dev = Device::Cpu;
+    let batch = make_batch(&data, &data.triples[..2], CueSet::Rgbd, 1.0, &dev).unwrap();
+    let (b, c, h, w) = batch.mid.dims4().unwrap();
+    let rays = PixelRays::new(w, h, data.hfov_deg(), DType::F32, &dev).unwrap();
+    let depth = batch
+        .mid
+        .narrow(1, 3, 1)
+        .unwrap()
+        .reshape((b, h * w))
+        .unwrap();
+    let id = MotionBatch::from_rows(&[[0.0; 3], [0.0; 3]], DType::F32, &dev).unwrap();
+    let r = uvonav::vo::geometry::reproject(&rays, &depth, &id).unwrap();
+    let warped = uvonav::ops::bilinear_sample(&batch.mid, &r.u, &r.v)
+        .unwrap()
+        .reshape((b, c, h, w))
+        .unwrap();
+    // Interior pixels with a depth reading are exact (borders too: identity lands on centres).
+    let diff = (warped.narrow(2, 1, h - 2).unwrap() - batch.mid.narrow(2, 1, h - 2).unwrap())
+        .unwrap()
+        .abs()
+        .unwrap()
+        .max_all()
+        .unwrap();
+    assert!(scalar(&diff) < 1e-5, "max difference {}", scalar(&diff));
+}
+
+fn tiny_config(dataset: &Path, out: &Path, supervision: &str) -> VoConfig {
+    let text = format!(
+        "dataset = {:?}\nout = {:?}\n[model]\ninput = 'rgbd'\nwidth = 8\nhead_channels = 16\n\
+         [train]\nsupervision = '{supervision}'\nbatch = 2\nepochs = 2\nlr_decay_last_epochs = 1\n\
+         checkpoint_every = 2\nsamples_per_epoch = 6\noptimizer = 'adam'\n",
+        dataset.display().to_string(),
+        out.display().to_string()
+    );
+    VoConfig::from_toml(&text, "test").unwrap()
+}
+
+/// Copies the tiny dataset without its pose files: unsupervised training must not need them.
+#[test]
+fn unsupervised_training_runs_without_pose_files_and_resumes() {
+    let src = tiny_dataset();
+    let tmp = tempfile::tempdir().unwrap();
+    let ds = tmp.path().join("no-poses");
+    std::fs::create_dir_all(&ds).unwrap();
+    for e in std::fs::read_dir(&src).unwrap() {
+        let p = e.unwrap().path();
+        let name = p.file_name().unwrap().to_string_lossy().to_string();
+        if !name.starts_with("poses-") {
+            std::fs::copy(&p, ds.join(&name)).unwrap();
+        }
+    }
+    let out = tmp.path().join("run");
+    let cfg = tiny_config(&ds, &out, "photometric");
+    let opts = |n| uvonav::vo::train::RunOptions {
+        max_steps: n,
+        quiet: true,
+    };
+    // 2 steps, "killed", then resumed to the end: 2 epochs x 3 steps.
+    let s = uvonav::vo::train::run(&cfg, &opts(Some(2))).unwrap();
+    assert!(!s.finished && s.state.global_step == 2);
+    let s = uvonav::vo::train::run(&cfg, &opts(None)).unwrap();
+    assert!(s.finished && s.state.global_step == 6, "{:?}", s.state);
+    assert!(out.join("model.safetensors").exists() && out.join("loss.png").exists());
+    let csv = std::fs::read_to_string(out.join("losses.csv")).unwrap();
+    assert_eq!(csv.lines().count(), 7, "{csv}");
+    // The supervised baseline on the same copy fails clearly: it needs the poses.
+    let e = uvonav::vo::train::run(
+        &tiny_config(&ds, &tmp.path().join("sup"), "supervised-baseline"),
+        &opts(None),
+    )
+    .err()
+    .unwrap();
+    assert!(format!("{e:#}").contains("pose"), "{e:#}");
+}
