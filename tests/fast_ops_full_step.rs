@@ -9,7 +9,7 @@ use uvonav::vo::data::Batch;
 use uvonav::vo::geometry::PixelRays;
 use uvonav::vo::loss::LossConfig;
 use uvonav::vo::net::NetConfig;
-use uvonav::vo::train::{build_net, step_loss};
+use uvonav::vo::train::step_loss;
 
 /// A synthetic batch: smooth random images and depths (so warps and SSIM see structure).
 fn batch(b: usize, h: usize, w: usize, input: CueSet, dev: &Device) -> Batch {
@@ -70,7 +70,13 @@ fn grads(
         head_channels: 16,
         ..Default::default()
     };
-    let (vm, net) = build_net(&cfg, &dev).unwrap();
+    // Double precision, so the comparison measures the kernels and not f32 summation order.
+    let vm = candle_nn::VarMap::new();
+    let net = uvonav::vo::net::CpNet::new(
+        candle_nn::VarBuilder::from_varmap(&vm, DType::F64, &dev),
+        &cfg,
+    )
+    .unwrap();
     // Same weights in both runs: fill every parameter deterministically by name.
     let mut names: Vec<String> = vm.data().lock().unwrap().keys().cloned().collect();
     names.sort();
@@ -91,12 +97,25 @@ fn grads(
                 base + scale * (((k * 7919 + i * 104729) % 1000) as f32 / 500.0 - 1.0) * 3.0
             })
             .collect();
-        v.set(&Tensor::from_vec(vals, v.dims(), &dev).unwrap())
-            .unwrap();
+        v.set(
+            &Tensor::from_vec(vals, v.dims(), &dev)
+                .unwrap()
+                .to_dtype(DType::F64)
+                .unwrap(),
+        )
+        .unwrap();
     }
     let bt = batch(b, h, w, CueSet::Rgbd, &dev);
-    let rays = [PixelRays::new(w, h, 70.0, DType::F32, &dev).unwrap()];
-    let noise = Tensor::zeros((b, 1, h, w), DType::F32, &dev).unwrap();
+    let f64 = |t: &Tensor| t.to_dtype(DType::F64).unwrap();
+    let bt = Batch {
+        prev: f64(&bt.prev),
+        mid: f64(&bt.mid),
+        next: f64(&bt.next),
+        input: f64(&bt.input),
+        true_motions: bt.true_motions,
+    };
+    let rays = [PixelRays::new(w, h, 70.0, DType::F64, &dev).unwrap()];
+    let noise = Tensor::zeros((b, 1, h, w), DType::F64, &dev).unwrap();
     let (loss, stats) = step_loss(&net, &bt, &rays, &LossConfig::default(), sup, &noise).unwrap();
     let g = loss.backward().unwrap();
     let out = names
@@ -136,10 +155,10 @@ fn fast_and_plain_steps_agree_on_loss_and_every_gradient() {
                     .unwrap()
                     .max_all()
                     .unwrap()
-                    .to_scalar::<f32>()
+                    .to_scalar::<f64>()
                     .unwrap()
             })
-            .fold(0f32, f32::max);
+            .fold(0f64, f64::max);
         for ((n, a), (_, b)) in gf.iter().zip(&gp) {
             // Norm-wise relative error per tensor (f32 sums in another order differ in the last
             // bits; a tensor of ~0 gradients is measured against the largest gradient).
@@ -148,7 +167,7 @@ fn fast_and_plain_steps_agree_on_loss_and_every_gradient() {
                     .unwrap()
                     .sum_all()
                     .unwrap()
-                    .to_scalar::<f32>()
+                    .to_scalar::<f64>()
                     .unwrap()
                     .sqrt()
             };

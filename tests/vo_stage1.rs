@@ -249,3 +249,44 @@ fn unsupervised_training_runs_without_pose_files_and_resumes() {
     .unwrap();
     assert!(format!("{e:#}").contains("pose"), "{e:#}");
 }
+
+/// Test-time refinement from a start 2 cm / 0.03 rad off lands within 1 cm and 0.01 rad of the
+/// true motion on rendered pairs (for most steps: textureless views may not constrain it).
+#[test]
+fn refinement_recovers_the_true_motion_from_a_perturbed_start() {
+    use uvonav::vo::refine::{refine_pose_pyramid, RefineConfig};
+    let data = VoData::load(&tiny_dataset(), true, None).unwrap();
+    let ks = moving_triples(&data);
+    let mut good = 0;
+    for &k in ks.iter().take(6) {
+        let f = data.triples[k];
+        let truth = data.true_motion(f + 1).unwrap();
+        let start = [truth[0] + 0.02, truth[1] - 0.02, truth[2] + 0.03];
+        let (a, b) = (data.cues(f, 1.0), data.cues(f + 1, 1.0));
+        let cfg = RefineConfig::default();
+        let m = refine_pose_pyramid(
+            &a,
+            &b,
+            data.width,
+            data.height,
+            data.hfov_deg(),
+            start,
+            &cfg,
+            2,
+        );
+        let t_err = ((m[0] - truth[0]).powi(2) + (m[1] - truth[1]).powi(2)).sqrt();
+        let r_err = (m[2] - truth[2]).abs();
+        let t0 = (0.02f32 * 0.02 * 2.0).sqrt();
+        assert!(
+            t_err <= t0 + 1e-4 && r_err <= 0.03 + 1e-4,
+            "refinement made step {k} worse: {m:?} vs {truth:?}"
+        );
+        if t_err < 0.01 && r_err < 0.01 {
+            good += 1;
+        }
+    }
+    assert!(
+        good >= 4,
+        "only {good} of 6 steps refined to within 1 cm and 0.01 rad"
+    );
+}

@@ -27,8 +27,9 @@ pub struct Args {
     /// Folder for the TUM trajectories, the picture and report.json.
     #[arg(long, default_value = "out/eval-vo")]
     out: PathBuf,
-    /// Test-time refinement iterations per step on the reprojection loss (0: the network alone).
-    #[arg(long, default_value_t = 0)]
+    /// Test-time refinement (Levenberg-Marquardt on the loss's cues, no labels) iterations per
+    /// step, seeded by the network; 0 reports the network alone.
+    #[arg(long, default_value_t = 10)]
     refine: usize,
     #[arg(long, default_value_t = 64)]
     batch: usize,
@@ -108,6 +109,15 @@ pub fn run(a: Args) -> Result<()> {
         },
     )?;
     let lines = report.lines();
+    println!(
+        "vo estimate: CP-Net {}, {} val steps",
+        if a.refine > 0 {
+            format!("+ {} test-time refinement iterations (no labels)", a.refine)
+        } else {
+            "alone (no refinement)".into()
+        },
+        report.steps
+    );
     for l in &lines {
         println!("{l}");
     }

@@ -121,6 +121,9 @@ fn push_input(out: &mut Vec<f32>, cues: &[f32], set: CueSet, n: usize) {
     }
 }
 
+/// True motions (dx, dz, dyaw) of the steps (t-1 -> t) and (t -> t+1) of a batch (baselines only).
+pub type TrueMotions = (Vec<[f32; 3]>, Vec<[f32; 3]>);
+
 /// One training batch of triples.
 pub struct Batch {
     /// (B, 7, H, W) cue images of t-1, t and t+1.
@@ -130,7 +133,7 @@ pub struct Batch {
     /// (2B, 2 * input channels, H, W): rows 0..B the pairs (t-1, t), rows B..2B the pairs (t, t+1).
     pub input: Tensor,
     /// True motions of (t-1 -> t) and (t -> t+1) when the data has poses (baselines only).
-    pub true_motions: Option<(Vec<[f32; 3]>, Vec<[f32; 3]>)>,
+    pub true_motions: Option<TrueMotions>,
 }
 
 pub fn make_batch(

@@ -10,7 +10,10 @@ use super::config::VoConfig;
 use super::data::{pair_input, VoData};
 use super::loss::LossConfig;
 use super::net::CpNet;
-use super::refine::{refine_pose, RefineConfig};
+use super::refine::{refine_pose_pyramid, RefineConfig};
+
+/// Pyramid levels of the test-time refinement (64x64 frames: 16, 32, 64).
+const REFINE_LEVELS: usize = 3;
 use super::traj::{
     ate, ate_aligned, integrate, plot_trajectories, rpe, write_tum, Motion, Pose2, StepErrors,
     Summary,
@@ -157,12 +160,22 @@ pub fn refine_pairs(
         return init.to_vec();
     }
     use rayon::prelude::*;
+    // The same cues as the loss the network was trained with.
     let cfg = RefineConfig {
         iters,
         min_depth_m: loss_cfg.min_depth_m as f32,
+        depth_weight: if loss_cfg.cues.depth() {
+            loss_cfg.depth as f32
+        } else {
+            0.0
+        },
+        edge_weight: if loss_cfg.cues.edge() {
+            loss_cfg.edge as f32
+        } else {
+            0.0
+        },
         ..Default::default()
     };
-    let intr = sim::render::Intrinsics::from_hfov(data.width, data.height, data.hfov_deg());
     pairs
         .par_iter()
         .zip(init)
@@ -171,7 +184,16 @@ pub fn refine_pairs(
                 data.cues(a, loss_cfg.edge_sigma),
                 data.cues(b, loss_cfg.edge_sigma),
             );
-            refine_pose(&ca, &cb, data.width, data.height, intr, *m, &cfg)
+            refine_pose_pyramid(
+                &ca,
+                &cb,
+                data.width,
+                data.height,
+                data.hfov_deg(),
+                *m,
+                &cfg,
+                REFINE_LEVELS,
+            )
         })
         .collect()
 }
@@ -260,7 +282,7 @@ pub fn evaluate(
             let tum = dir.join("tum");
             std::fs::create_dir_all(&tum)?;
             let ts: Vec<f64> = (0..true_path.len()).map(|i| i as f64).collect();
-            let cam_h = 0.88;
+            let cam_h = sim::render::CameraSpec::new(data.width, data.height).height_m;
             write_tum(
                 &tum.join(format!("traj-{ti:04}-true.txt")),
                 &ts,

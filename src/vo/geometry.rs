@@ -162,8 +162,8 @@ mod tests {
         let (u, v) = (r.u.to_vec2::<f64>().unwrap(), r.v.to_vec2::<f64>().unwrap());
         for j in 0..5 {
             for i in 0..7 {
-                assert!((u[0][j * 7 + i] - i as f64).abs() < 1e-9);
-                assert!((v[0][j * 7 + i] - j as f64).abs() < 1e-9);
+                assert!((u[0][j * 7 + i] - i as f64).abs() < 1e-5); // rays are computed in f32
+                assert!((v[0][j * 7 + i] - j as f64).abs() < 1e-5);
             }
         }
     }

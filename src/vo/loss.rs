@@ -169,7 +169,8 @@ pub fn reprojection_loss(
         let n_warped = cands.len();
         if cfg.automask {
             for s in sources {
-                let id = pixel_error(s.cues, tgt, &s.cues.narrow(1, cues::DEPTH.start, 1)?, cfg)?;
+                // "No motion": the point's depth in the source camera is the target's reading.
+                let id = pixel_error(s.cues, tgt, &depth_t, cfg)?;
                 cands.push((id + tie_noise)?);
             }
         }
@@ -206,6 +207,32 @@ pub fn reprojection_loss(
         valid_fraction: (count / (b * h * w) as f64) as f32,
         automasked_fraction: (automasked / count.max(1.0)) as f32,
     })
+}
+
+/// The cue images of the loss pyramid: level 0 is `cues` itself, each next level the 2x2 mean
+/// of the previous one (data only, outside autograd). Depth averages only its valid readings
+/// (> 0); a coarse pixel with no valid reading below it reads 0 (no reading).
+pub fn cue_pyramid(cues: &Tensor, scales: usize) -> Result<Vec<Tensor>> {
+    let mut out = vec![cues.clone()];
+    for _ in 1..scales.max(1) {
+        let last = out.last().unwrap();
+        let (_, c, h, w) = last.dims4()?;
+        if h < 8 || w < 8 {
+            break;
+        }
+        let d = last.narrow(1, cues::DEPTH.start, 1)?;
+        let valid = d.gt(0.0)?.to_dtype(d.dtype())?;
+        let mean_valid = valid.avg_pool2d(2)?;
+        let depth = (d.avg_pool2d(2)? / mean_valid.clamp(1e-6, 1.0)?)?;
+        let rest = last.avg_pool2d(2)?;
+        let parts = [
+            rest.narrow(1, 0, cues::DEPTH.start)?,
+            depth,
+            rest.narrow(1, cues::DEPTH.end, c - cues::DEPTH.end)?,
+        ];
+        out.push(Tensor::cat(&parts, 1)?);
+    }
+    Ok(out)
 }
 
 #[cfg(test)]
@@ -264,19 +291,4 @@ mod tests {
             }
         }
     }
-}
-
-/// The cue images of the loss pyramid: level 0 is `cues` itself, each next level the 2x2 mean
-/// of the previous one (data only, outside autograd).
-pub fn cue_pyramid(cues: &Tensor, scales: usize) -> Result<Vec<Tensor>> {
-    let mut out = vec![cues.clone()];
-    for _ in 1..scales.max(1) {
-        let last = out.last().unwrap();
-        let (_, _, h, w) = last.dims4()?;
-        if h < 8 || w < 8 {
-            break;
-        }
-        out.push(last.avg_pool2d(2)?);
-    }
-    Ok(out)
 }

@@ -90,7 +90,7 @@ impl Optimizer {
         }
         map.insert(
             "__steps".into(),
-            Tensor::new(&[self.steps as f32], &candle_core::Device::Cpu)?,
+            Tensor::new(&[self.steps as u32], &candle_core::Device::Cpu)?,
         );
         candle_core::safetensors::save(&map, path)
             .with_context(|| format!("writing optimiser state {}", path.display()))
@@ -114,9 +114,11 @@ impl Optimizer {
                 *slot = t.to_dtype(p.dtype())?;
             }
         }
-        if let Some(s) = map.get("__steps") {
-            self.steps = s.to_vec1::<f32>()?[0] as u64;
-        }
+        let s = map
+            .get("__steps")
+            .with_context(|| format!("{}: no step count", path.display()))?;
+        // u32 since this version; older state files stored an f32.
+        self.steps = s.to_dtype(candle_core::DType::F64)?.to_vec1::<f64>()?[0] as u64;
         Ok(())
     }
 }

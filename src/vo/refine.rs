@@ -83,12 +83,12 @@ impl Pair<'_> {
             return None;
         }
         let mut r = [0f32; R];
-        for ch in 0..3 {
-            r[ch] = sample(&self.b[ch * n..(ch + 1) * n], w, h, u, v) - self.a[ch * n + k];
+        for (ch, rc) in r.iter_mut().enumerate().take(3) {
+            *rc = sample(&self.b[ch * n..(ch + 1) * n], w, h, u, v) - self.a[ch * n + k];
         }
         r[3] = cfg.depth_weight * (db - ds);
-        for ch in 4..7 {
-            r[ch] = cfg.edge_weight
+        for (ch, rc) in r.iter_mut().enumerate().skip(4) {
+            *rc = cfg.edge_weight
                 * (sample(&self.b[ch * n..(ch + 1) * n], w, h, u, v) - self.a[ch * n + k]);
         }
         Some(r)
@@ -103,23 +103,35 @@ impl Pair<'_> {
         }
     }
 
-    fn cost(&self, m: [f32; 3], cfg: &RefineConfig) -> (f64, usize) {
-        let mut c = 0f64;
-        let mut count = 0;
+    fn huber_cost(r: f32, cfg: &RefineConfig) -> f64 {
+        let a = r.abs();
+        (if a <= cfg.huber {
+            0.5 * a * a
+        } else {
+            cfg.huber * (a - 0.5 * cfg.huber)
+        }) as f64
+    }
+
+    /// Which pixels are valid at pose `m`.
+    fn valid_set(&self, m: [f32; 3], cfg: &RefineConfig) -> Vec<bool> {
+        (0..self.w * self.h)
+            .map(|k| self.residual(k, m, cfg).is_some())
+            .collect()
+    }
+
+    /// Robust costs of poses `m` and `cand` over the pixels valid at both, so that a step can
+    /// neither win by pushing its worst pixels out of view nor lose because a correct forward
+    /// move carries border pixels out of the image.
+    fn compare(&self, m: [f32; 3], cand: [f32; 3], cfg: &RefineConfig) -> (f64, f64, usize) {
+        let (mut a, mut b, mut n) = (0f64, 0f64, 0usize);
         for k in 0..self.w * self.h {
-            if let Some(r) = self.residual(k, m, cfg) {
-                count += 1;
-                for v in r {
-                    let a = v.abs();
-                    c += if a <= cfg.huber {
-                        0.5 * a * a
-                    } else {
-                        cfg.huber * (a - 0.5 * cfg.huber)
-                    } as f64;
-                }
+            if let (Some(r0), Some(r1)) = (self.residual(k, m, cfg), self.residual(k, cand, cfg)) {
+                a += r0.iter().map(|&v| Self::huber_cost(v, cfg)).sum::<f64>();
+                b += r1.iter().map(|&v| Self::huber_cost(v, cfg)).sum::<f64>();
+                n += 1;
             }
         }
-        (c, count)
+        (a, b, n)
     }
 }
 
@@ -137,12 +149,9 @@ pub fn refine_pose(
     assert_eq!(a.len(), CUE_CHANNELS * w * h);
     let pair = Pair { a, b, w, h, intr };
     let mut m = init;
-    let (c0, count) = pair.cost(m, cfg);
-    if count < 32 {
+    if pair.valid_set(m, cfg).iter().filter(|&&v| v).count() < 32 {
         return init;
     }
-    // Mean robust cost per valid pixel (the valid set shifts a little with the pose).
-    let mut mean = c0 / count as f64;
     let mut lambda = 1e-3f64;
     let eps = [1e-3f32, 1e-3, 1e-3];
     for _ in 0..cfg.iters {
@@ -195,10 +204,9 @@ pub fn refine_pose(
                 m[1] + delta[1] as f32,
                 m[2] + delta[2] as f32,
             ];
-            let (c, n) = pair.cost(cand, cfg);
-            if n >= 32 && c / (n as f64) <= mean {
+            let (now, then, shared) = pair.compare(m, cand, cfg);
+            if shared >= 32 && then < now {
                 m = cand;
-                mean = c / n as f64;
                 lambda = (lambda * 0.3).max(1e-7);
                 improved = true;
                 break;
@@ -231,4 +239,66 @@ fn solve3(a: [[f64; 3]; 3], b: [f64; 3]) -> Option<[f64; 3]> {
         *xi = det(&m) / d;
     }
     Some(x)
+}
+
+/// The 2x2 mean of a cue image (CUE_CHANNELS, H, W); depth averages only its valid readings.
+pub fn half_cues(c: &[f32], w: usize, h: usize) -> (Vec<f32>, usize, usize) {
+    let (w2, h2) = (w / 2, h / 2);
+    let mut out = vec![0f32; CUE_CHANNELS * w2 * h2];
+    for ch in 0..CUE_CHANNELS {
+        let src = &c[ch * w * h..][..w * h];
+        let dst = &mut out[ch * w2 * h2..][..w2 * h2];
+        for y in 0..h2 {
+            for x in 0..w2 {
+                let q = [
+                    src[2 * y * w + 2 * x],
+                    src[2 * y * w + 2 * x + 1],
+                    src[(2 * y + 1) * w + 2 * x],
+                    src[(2 * y + 1) * w + 2 * x + 1],
+                ];
+                dst[y * w2 + x] = if ch == 3 {
+                    let valid: Vec<f32> = q.iter().copied().filter(|&d| d > 0.0).collect();
+                    if valid.is_empty() {
+                        0.0
+                    } else {
+                        valid.iter().sum::<f32>() / valid.len() as f32
+                    }
+                } else {
+                    0.25 * (q[0] + q[1] + q[2] + q[3])
+                };
+            }
+        }
+    }
+    (out, w2, h2)
+}
+
+/// Coarse to fine: `levels` pyramid levels (1 = full resolution only), refining at the coarsest
+/// first, where a wrong start of several pixels is still inside the basin.
+#[allow(clippy::too_many_arguments)]
+pub fn refine_pose_pyramid(
+    a: &[f32],
+    b: &[f32],
+    w: usize,
+    h: usize,
+    hfov_deg: f32,
+    init: [f32; 3],
+    cfg: &RefineConfig,
+    levels: usize,
+) -> [f32; 3] {
+    let mut pyr = vec![(a.to_vec(), b.to_vec(), w, h)];
+    for _ in 1..levels.max(1) {
+        let (pa, pb, pw, ph) = pyr.last().unwrap();
+        if *pw < 16 || *ph < 16 {
+            break;
+        }
+        let (na, nw, nh) = half_cues(pa, *pw, *ph);
+        let (nb, _, _) = half_cues(pb, *pw, *ph);
+        pyr.push((na, nb, nw, nh));
+    }
+    let mut m = init;
+    for (pa, pb, pw, ph) in pyr.iter().rev() {
+        let intr = Intrinsics::from_hfov(*pw, *ph, hfov_deg);
+        m = refine_pose(pa, pb, *pw, *ph, intr, m, cfg);
+    }
+    m
 }

@@ -105,7 +105,7 @@ pub fn step_loss(
                 });
             }
             let loss = (total.expect("at least one level") / mid.len() as f64)?;
-            stats.loss = loss.to_scalar::<f32>()?;
+            stats.loss = loss.to_dtype(DType::F32)?.to_scalar::<f32>()?;
             Ok((loss, stats))
         }
         Supervision::SupervisedBaseline => {
@@ -113,14 +113,17 @@ pub fn step_loss(
                 bail!("the supervised baseline needs the dataset's pose files");
             };
             let dev = batch.mid.device();
-            let truth =
-                MotionBatch::from_rows(&[a.as_slice(), c.as_slice()].concat(), DType::F32, dev)?;
+            let truth = MotionBatch::from_rows(
+                &[a.as_slice(), c.as_slice()].concat(),
+                batch.mid.dtype(),
+                dev,
+            )?;
             let l1 = |p: &Tensor, t: &Tensor| (p - t)?.abs()?.mean_all();
             let m = &out.motion;
             let loss =
                 ((l1(&m.dx, &truth.dx)? + l1(&m.dz, &truth.dz)?)? + l1(&m.dyaw, &truth.dyaw)?)?;
             let stats = StepStats {
-                loss: loss.to_scalar::<f32>()?,
+                loss: loss.to_dtype(DType::F32)?.to_scalar::<f32>()?,
                 valid_fraction: 1.0,
                 automasked_fraction: 0.0,
             };
@@ -492,6 +495,12 @@ fn checkpoint(
     let model_file = format!("model-{:08}.safetensors", state.global_step);
     let optim_file = format!("optim-{:08}.safetensors", state.global_step);
     if model_file == old.0 {
+        // Same weights (an epoch ended right after a checkpoint): only the bookkeeping changed.
+        state.elapsed_s = elapsed_s;
+        write_atomic(
+            &out.join("state.json"),
+            serde_json::to_string_pretty(state)?.as_bytes(),
+        )?;
         return Ok(());
     }
     let tmp = out.join(format!("{model_file}.tmp"));
