@@ -10,6 +10,8 @@ pub struct Progress {
     last: Instant,
     /// Shown after the counts (e.g. the current loss).
     message: String,
+    /// Work already done before this run (a resumed job): not counted in the rate.
+    base: usize,
 }
 
 impl Progress {
@@ -21,6 +23,15 @@ impl Progress {
             start: now,
             last: now - Duration::from_secs(1),
             message: String::new(),
+            base: 0,
+        }
+    }
+
+    /// A progress line for a resumed job that had `done` of `total` finished already.
+    pub fn resumed(what: &'static str, total: usize, done: usize) -> Self {
+        Self {
+            base: done,
+            ..Self::new(what, total)
         }
     }
 
@@ -35,7 +46,7 @@ impl Progress {
         }
         self.last = Instant::now();
         let secs = self.start.elapsed().as_secs_f64().max(1e-9);
-        let rate = done as f64 / secs;
+        let rate = done.saturating_sub(self.base) as f64 / secs;
         let eta = if rate > 0.0 {
             (self.total.saturating_sub(done)) as f64 / rate
         } else {

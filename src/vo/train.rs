@@ -326,7 +326,7 @@ pub fn run(cfg: &VoConfig, opts: &RunOptions) -> Result<RunSummary> {
         "fewer triples per epoch than one batch of {b}"
     );
     let total_steps = steps_per_epoch * cfg.train.epochs;
-    let mut progress = Progress::new("steps", total_steps);
+    let mut progress = Progress::resumed("steps", total_steps, state.global_step as usize);
     let mut this_call = 0u64;
     let run_start = Instant::now();
     let elapsed_before = state.elapsed_s;
