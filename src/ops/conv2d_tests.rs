@@ -1,6 +1,7 @@
 //! Tests of the fast conv2d: forward and gradients against plain candle on odd shapes, gradients
 //! against central finite differences, the switch, and the fallbacks.
 
+use super::test_util::{det, rel_err};
 use super::{conv2d, conv2d_fast, conv2d_plain, fast_ops, set_fast_ops};
 use candle_core::{DType, Device, Result, Tensor, Var};
 
@@ -29,33 +30,6 @@ const CASES: [Case; 7] = [
     (2, 3, 6, 5, 4, 2, 3, 2, 1),
     (3, 8, 7, 5, 13, 1, 1, 1, 0),
 ];
-
-/// Deterministic values in [-1, 1) (a small LCG), so failures reproduce exactly.
-fn det(dims: &[usize], seed: u64, dtype: DType) -> Result<Tensor> {
-    let count: usize = dims.iter().product();
-    let mut state = seed
-        .wrapping_mul(6364136223846793005)
-        .wrapping_add(1442695040888963407);
-    let vals: Vec<f64> = (0..count)
-        .map(|_| {
-            state = state
-                .wrapping_mul(6364136223846793005)
-                .wrapping_add(1442695040888963407);
-            ((state >> 11) as f64 / (1u64 << 53) as f64) * 2.0 - 1.0
-        })
-        .collect();
-    Tensor::from_vec(vals, dims, &Device::Cpu)?.to_dtype(dtype)
-}
-
-/// max |a - b| / max |b|: the error relative to the reference's scale.
-fn rel_err(a: &Tensor, b: &Tensor) -> Result<f64> {
-    assert_eq!(a.dims(), b.dims());
-    let a = a.to_dtype(DType::F64)?;
-    let b = b.to_dtype(DType::F64)?;
-    let diff = (&a - &b)?.abs()?.max_all()?.to_scalar::<f64>()?;
-    let scale = b.abs()?.max_all()?.to_scalar::<f64>()?.max(1e-30);
-    Ok(diff / scale)
-}
 
 fn inputs(case: Case, dtype: DType) -> Result<(Tensor, Tensor)> {
     let (n, c, h, w, o, kh, kw, _, _) = case;

@@ -11,6 +11,8 @@ mod im2col;
 mod norm_pool_tests;
 mod pool;
 mod softmax;
+#[cfg(test)]
+mod test_util;
 mod warp;
 
 pub use softmax::{softmax_expectation, softmax_expectation_fast, softmax_expectation_plain};
