@@ -2,7 +2,8 @@
 //! with its backward de/dl_k = p_k (v_k - e). (candle-nn's `softmax_last_dim` has no backward,
 //! which silently cuts the graph; this op and its plain composition both have one.)
 
-use candle_core::{bail, CpuStorage, CustomOp2, DType, Layout, Result, Shape, Tensor, D};
+use super::eltwise::{input, is_f64, Real};
+use candle_core::{CpuStorage, CustomOp2, DType, Layout, Result, Shape, Tensor, D};
 use rayon::prelude::*;
 
 /// `logits` (B, N), `values` (1, N) or (N,): the expectation (B,). No gradient for the values.
@@ -40,73 +41,45 @@ struct SoftmaxExpectation;
 /// (logits, values) -> softmax probabilities (B, N), for the backward.
 struct Probs;
 
-fn probs<T: num::Float>(l: &[T], n: usize) -> Vec<T> {
+fn probs<T: Real>(l: &[T], n: usize) -> Vec<T> {
     let mut p = l.to_vec();
     p.par_chunks_mut(n).for_each(|row| {
-        let m = row.iter().copied().fold(T::neg_infinity(), T::max);
-        let mut s = T::zero();
+        let m = row
+            .iter()
+            .map(|v| v.to_f64())
+            .fold(f64::NEG_INFINITY, f64::max);
+        let mut s = 0f64;
         for v in row.iter_mut() {
-            *v = (*v - m).exp();
-            s = s + *v;
+            let e = (v.to_f64() - m).exp();
+            s += e;
+            *v = T::from_f64(e);
         }
         for v in row.iter_mut() {
-            *v = *v / s;
+            *v = T::from_f64(v.to_f64() / s);
         }
     });
     p
 }
 
-mod num {
-    pub trait Float:
-        Copy
-        + Send
-        + Sync
-        + PartialOrd
-        + std::ops::Add<Output = Self>
-        + std::ops::Sub<Output = Self>
-        + std::ops::Mul<Output = Self>
-        + std::ops::Div<Output = Self>
-    {
-        fn neg_infinity() -> Self;
-        fn zero() -> Self;
-        fn max(self, o: Self) -> Self;
-        fn exp(self) -> Self;
-    }
-    macro_rules! f {
-        ($t:ty) => {
-            impl Float for $t {
-                fn neg_infinity() -> Self {
-                    <$t>::NEG_INFINITY
-                }
-                fn zero() -> Self {
-                    0.0
-                }
-                fn max(self, o: Self) -> Self {
-                    <$t>::max(self, o)
-                }
-                fn exp(self) -> Self {
-                    <$t>::exp(self)
-                }
-            }
-        };
-    }
-    f!(f32);
-    f!(f64);
-}
-
-fn slice<'a, T>(s: &'a [T], l: &Layout) -> Result<&'a [T]> {
-    match l.contiguous_offsets() {
-        Some((a, b)) => Ok(&s[a..b]),
-        None => bail!("softmax expectation: input not contiguous"),
-    }
-}
-
-fn expectation<T: num::Float>(l: &[T], v: &[T]) -> Vec<T> {
+fn expectation<T: Real>(l: &[T], v: &[T]) -> Vec<T> {
     let n = v.len();
     probs(l, n)
         .chunks(n)
-        .map(|p| p.iter().zip(v).fold(T::zero(), |a, (&p, &v)| a + p * v))
+        .map(|p| T::from_f64(p.iter().zip(v).map(|(p, v)| p.to_f64() * v.to_f64()).sum()))
         .collect()
+}
+
+fn run<T: Real>(
+    name: &str,
+    s1: &CpuStorage,
+    l1: &Layout,
+    s2: &CpuStorage,
+    l2: &Layout,
+) -> Result<CpuStorage> {
+    Ok(T::storage(expectation::<T>(
+        input(name, s1, l1)?,
+        input(name, s2, l2)?,
+    )))
 }
 
 impl CustomOp2 for SoftmaxExpectation {
@@ -121,14 +94,10 @@ impl CustomOp2 for SoftmaxExpectation {
         l2: &Layout,
     ) -> Result<(CpuStorage, Shape)> {
         let (b, _) = l1.shape().dims2()?;
-        let out = match (s1, s2) {
-            (CpuStorage::F32(l), CpuStorage::F32(v)) => {
-                CpuStorage::F32(expectation(slice(l, l1)?, slice(v, l2)?))
-            }
-            (CpuStorage::F64(l), CpuStorage::F64(v)) => {
-                CpuStorage::F64(expectation(slice(l, l1)?, slice(v, l2)?))
-            }
-            _ => bail!("softmax expectation: f32 or f64 of one dtype only"),
+        let out = if is_f64(self.name(), s1)? {
+            run::<f64>(self.name(), s1, l1, s2, l2)?
+        } else {
+            run::<f32>(self.name(), s1, l1, s2, l2)?
         };
         Ok((out, Shape::from(b)))
     }
@@ -160,10 +129,10 @@ impl CustomOp2 for Probs {
         _l2: &Layout,
     ) -> Result<(CpuStorage, Shape)> {
         let (b, n) = l1.shape().dims2()?;
-        let out = match s1 {
-            CpuStorage::F32(l) => CpuStorage::F32(probs(slice(l, l1)?, n)),
-            CpuStorage::F64(l) => CpuStorage::F64(probs(slice(l, l1)?, n)),
-            _ => bail!("softmax expectation: f32 or f64 only"),
+        let out = if is_f64(self.name(), s1)? {
+            f64::storage(probs::<f64>(input(self.name(), s1, l1)?, n))
+        } else {
+            f32::storage(probs::<f32>(input(self.name(), s1, l1)?, n))
         };
         Ok((out, Shape::from((b, n))))
     }

@@ -332,19 +332,16 @@ pub fn run(cfg: &VoConfig, opts: &RunOptions) -> Result<RunSummary> {
     let elapsed_before = state.elapsed_s;
     let mut window = (Instant::now(), 0usize);
     let mut rate = 0.0f64;
+    let save = |opt: &Optimizer, state: &mut RunState, rows: &[CsvRow]| {
+        let elapsed = elapsed_before + run_start.elapsed().as_secs_f64();
+        checkpoint(&out, &vm, opt, state, elapsed, rows)
+    };
     while state.epoch < cfg.train.epochs {
         let order = epoch_order(data.triples.len(), cfg, state.epoch);
         let lr = lr_at(cfg, state.epoch);
         while state.step_in_epoch < steps_per_epoch {
             if opts.max_steps.is_some_and(|m| this_call >= m) {
-                checkpoint(
-                    &out,
-                    &vm,
-                    &opt,
-                    &mut state,
-                    elapsed_before + run_start.elapsed().as_secs_f64(),
-                    &rows,
-                )?;
+                save(&opt, &mut state, &rows)?;
                 if !opts.quiet {
                     progress.finish(state.global_step as usize);
                 }
@@ -419,26 +416,12 @@ pub fn run(cfg: &VoConfig, opts: &RunOptions) -> Result<RunSummary> {
                 progress.update(state.global_step as usize);
             }
             if state.global_step % cfg.train.checkpoint_every as u64 == 0 {
-                checkpoint(
-                    &out,
-                    &vm,
-                    &opt,
-                    &mut state,
-                    elapsed_before + run_start.elapsed().as_secs_f64(),
-                    &rows,
-                )?;
+                save(&opt, &mut state, &rows)?;
             }
         }
         state.epoch += 1;
         state.step_in_epoch = 0;
-        checkpoint(
-            &out,
-            &vm,
-            &opt,
-            &mut state,
-            elapsed_before + run_start.elapsed().as_secs_f64(),
-            &rows,
-        )?;
+        save(&opt, &mut state, &rows)?;
     }
     // The finished weights under a stable name.
     std::fs::copy(out.join(&state.model_file), out.join("model.safetensors"))?;
