@@ -290,3 +290,60 @@ fn refinement_recovers_the_true_motion_from_a_perturbed_start() {
         "only {good} of 6 steps refined to within 1 cm and 0.01 rad"
     );
 }
+
+/// A turn read the wrong way (the network's typical gross error) is outside the single-start
+/// basin; the multi-hypothesis refinement recovers it from the action space's starts, on the
+/// photometric cost alone, and keeps the pose inside the bins' range.
+#[test]
+fn multistart_refinement_recovers_a_turn_read_the_wrong_way() {
+    use uvonav::vo::refine::{action_space_starts, refine_pose_multistart, RefineConfig};
+    let data = VoData::load(&tiny_dataset(), true, None).unwrap();
+    let turns: Vec<usize> = (0..data.triples.len())
+        .filter(|&k| {
+            let m = data.true_motion(data.triples[k] + 1).unwrap();
+            m[2].abs() > 0.15
+        })
+        .take(6)
+        .collect();
+    assert!(turns.len() >= 3, "only {} turns", turns.len());
+    let bounds = [[-0.25, 0.25], [-0.40, 0.05], [-0.40, 0.40]];
+    let cfg = RefineConfig {
+        bounds: Some(bounds),
+        ..Default::default()
+    };
+    let env = sim::env::EnvConfig::default();
+    let starts = action_space_starts(env.forward_step_m, env.turn_step_rad);
+    let mut good = 0;
+    for &k in &turns {
+        let f = data.triples[k];
+        let truth = data.true_motion(f + 1).unwrap();
+        let wrong = [0.0, 0.0, -truth[2]];
+        let (a, b) = (data.cues(f, 1.0), data.cues(f + 1, 1.0));
+        let m = refine_pose_multistart(
+            &a,
+            &b,
+            data.width,
+            data.height,
+            data.hfov_deg(),
+            wrong,
+            &starts,
+            &cfg,
+            3,
+        );
+        for p in 0..3 {
+            assert!(
+                (bounds[p][0]..=bounds[p][1]).contains(&m[p]),
+                "{m:?} leaves the bins' range"
+            );
+        }
+        let t_err = ((m[0] - truth[0]).powi(2) + (m[1] - truth[1]).powi(2)).sqrt();
+        if t_err < 0.02 && (m[2] - truth[2]).abs() < 0.02 {
+            good += 1;
+        }
+    }
+    assert!(
+        2 * good >= turns.len(),
+        "only {good} of {} wrong-way turns recovered",
+        turns.len()
+    );
+}

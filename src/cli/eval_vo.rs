@@ -110,13 +110,18 @@ pub fn run(a: Args) -> Result<()> {
     )?;
     let lines = report.lines();
     println!(
-        "vo estimate: CP-Net {}, {} val steps",
+        "vo estimate: {} {}, {} {} steps",
+        match cfg.model.head {
+            crate::vo::net::HeadKind::CpNet => "CP-Net",
+            crate::vo::net::HeadKind::Regression => "regression-head net (baseline)",
+        },
         if a.refine > 0 {
             format!("+ {} test-time refinement iterations (no labels)", a.refine)
         } else {
             "alone (no refinement)".into()
         },
-        report.steps
+        report.steps,
+        data.manifest.config.split
     );
     for l in &lines {
         println!("{l}");

@@ -137,6 +137,13 @@ mod tests {
             "six Table III rows and the supervised baseline"
         );
         paths.extend(table);
+        let mut baselines: Vec<PathBuf> = std::fs::read_dir(root.join("baselines"))
+            .unwrap()
+            .map(|e| e.unwrap().path())
+            .collect();
+        baselines.sort();
+        assert_eq!(baselines.len(), 2, "the CPU profile's two baselines");
+        paths.extend(baselines);
         for p in paths {
             let c = VoConfig::load(&p).unwrap();
             let name = p.file_name().unwrap().to_string_lossy().to_string();

@@ -9,8 +9,9 @@
 use super::config::VoConfig;
 use super::data::{pair_input, VoData};
 use super::loss::LossConfig;
+use super::net::BinSet;
 use super::net::CpNet;
-use super::refine::{refine_pose_pyramid, RefineConfig};
+use super::refine::{action_space_starts, refine_pose_multistart, RefineConfig};
 
 /// Pyramid levels of the test-time refinement (64x64 frames: 16, 32, 64).
 const REFINE_LEVELS: usize = 3;
@@ -149,12 +150,15 @@ pub fn predict_pairs(
 }
 
 /// Test-time refinement of each pair's estimate (see `vo::refine`); `iters` = 0 keeps `init`.
+/// Poses stay inside the range of the network's bins; besides the network's estimate, the
+/// action space's nominal motions are tried as starts (multi-hypothesis, on the cost alone).
 pub fn refine_pairs(
     data: &VoData,
     pairs: &[(usize, usize)],
     init: &[[f32; 3]],
     iters: usize,
     loss_cfg: &LossConfig,
+    bins: &BinSet,
 ) -> Vec<[f32; 3]> {
     if iters == 0 {
         return init.to_vec();
@@ -174,8 +178,15 @@ pub fn refine_pairs(
         } else {
             0.0
         },
+        bounds: Some([
+            [bins.lateral.lo, bins.lateral.hi],
+            [bins.forward.lo, bins.forward.hi],
+            [bins.yaw.lo, bins.yaw.hi],
+        ]),
         ..Default::default()
     };
+    let env = sim::env::EnvConfig::default();
+    let starts = action_space_starts(env.forward_step_m, env.turn_step_rad);
     pairs
         .par_iter()
         .zip(init)
@@ -184,13 +195,14 @@ pub fn refine_pairs(
                 data.cues(a, loss_cfg.edge_sigma),
                 data.cues(b, loss_cfg.edge_sigma),
             );
-            refine_pose_pyramid(
+            refine_pose_multistart(
                 &ca,
                 &cb,
                 data.width,
                 data.height,
                 data.hfov_deg(),
                 *m,
+                &starts,
                 &cfg,
                 REFINE_LEVELS,
             )
@@ -217,10 +229,19 @@ pub fn evaluate(
     anyhow::ensure!(!pairs.is_empty(), "no steps to evaluate");
     let mut progress = Progress::new("steps", pairs.len());
     let mut est = Vec::with_capacity(pairs.len());
+    let mut net_est = Vec::with_capacity(pairs.len());
     for chunk in pairs.chunks(256) {
         let p = predict_pairs(net, data, chunk, opts.batch, cfg.loss.edge_sigma)?;
-        let p = refine_pairs(data, chunk, &p, opts.refine_iters, &cfg.loss);
-        est.extend(p);
+        let r = refine_pairs(
+            data,
+            chunk,
+            &p,
+            opts.refine_iters,
+            &cfg.loss,
+            &cfg.model.bins,
+        );
+        net_est.extend(p);
+        est.extend(r);
         if !opts.quiet {
             progress.update(est.len());
         }
@@ -240,6 +261,17 @@ pub fn evaluate(
     let estm: Vec<Motion> = est.iter().map(to_motion).collect();
     let errs = StepErrors::new(&estm, &truth);
     let cm: Vec<f32> = errs.translation_m.iter().map(|v| v * 100.0).collect();
+    if let Some(dir) = &opts.out {
+        write_steps_csv(
+            &dir.join("steps.csv"),
+            data,
+            &pairs,
+            &truth,
+            &net_est,
+            &est,
+            &errs,
+        )?;
+    }
     let mut by_action = [(0usize, 0f32, 0f32); 3];
     for (k, &(_, b)) in pairs.iter().enumerate() {
         let slot = match data.frames[b].action {
@@ -330,6 +362,50 @@ pub fn evaluate(
         rpe_rotation_rad: (rr / rn.max(1) as f64).sqrt() as f32,
         by_action,
     })
+}
+
+/// One row per evaluated step: where it is, the action, the true motion, the network's and the
+/// final (refined) estimate, and the final errors, for finding where the error tails come from.
+fn write_steps_csv(
+    path: &Path,
+    data: &VoData,
+    pairs: &[(usize, usize)],
+    truth: &[Motion],
+    net_est: &[[f32; 3]],
+    est: &[[f32; 3]],
+    errs: &StepErrors,
+) -> Result<()> {
+    use std::fmt::Write as _;
+    if let Some(dir) = path.parent() {
+        std::fs::create_dir_all(dir)?;
+    }
+    let mut s = String::from(
+        "trajectory,step,action,collided,true_dx,true_dz,true_dyaw,net_dx,net_dz,net_dyaw,est_dx,est_dz,est_dyaw,err_cm,err_rad\n",
+    );
+    for (k, &(_, b)) in pairs.iter().enumerate() {
+        let f = &data.frames[b];
+        let (t, n, e) = (&truth[k], net_est[k], est[k]);
+        writeln!(
+            s,
+            "{},{},{},{},{:.5},{:.5},{:.5},{:.5},{:.5},{:.5},{:.5},{:.5},{:.5},{:.3},{:.5}",
+            f.trajectory,
+            f.index,
+            f.action,
+            u8::from(f.collided),
+            t.dx,
+            t.dz,
+            t.dyaw,
+            n[0],
+            n[1],
+            n[2],
+            e[0],
+            e[1],
+            e[2],
+            errs.translation_m[k] * 100.0,
+            errs.rotation_rad[k]
+        )?;
+    }
+    std::fs::write(path, s).map_err(|e| anyhow::anyhow!("writing {}: {e}", path.display()))
 }
 
 /// Facts about trained weights that evaluation needs: the frame size and field of view.

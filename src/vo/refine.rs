@@ -13,9 +13,15 @@ pub struct RefineConfig {
     /// Weight of the depth residual (m) against the RGB residuals (0-1 units).
     pub depth_weight: f32,
     pub edge_weight: f32,
-    /// Huber threshold of the weighted residuals.
+    /// Huber threshold of the weighted residuals. Small (nearly L1), so that occlusions,
+    /// disocclusions and specular-free but textureless pixels weigh little: on a train-split tuning
+    /// set (1,000 steps, seed 7) 0.05 gave 1.81 cm / 0.0090 rad, 0.005 1.05 / 0.0060, 0.002
+    /// 0.98 / 0.0057, 0.001 0.96 / 0.0056 with the shipped weights.
     pub huber: f32,
     pub min_depth_m: f32,
+    /// The motion range (lo, hi) of (dx, dz, dyaw) a step is kept inside: the range of the
+    /// network's LM bins, i.e. what one action can do. None: unbounded.
+    pub bounds: Option<[[f32; 2]; 3]>,
 }
 
 impl Default for RefineConfig {
@@ -24,8 +30,22 @@ impl Default for RefineConfig {
             iters: 10,
             depth_weight: 1.0,
             edge_weight: 1.0,
-            huber: 0.05,
+            huber: 0.002,
             min_depth_m: 0.1,
+            bounds: None,
+        }
+    }
+}
+
+impl RefineConfig {
+    fn clamp(&self, m: [f32; 3]) -> [f32; 3] {
+        match self.bounds {
+            None => m,
+            Some(b) => [
+                m[0].clamp(b[0][0], b[0][1]),
+                m[1].clamp(b[1][0], b[1][1]),
+                m[2].clamp(b[2][0], b[2][1]),
+            ],
         }
     }
 }
@@ -148,6 +168,7 @@ pub fn refine_pose(
 ) -> [f32; 3] {
     assert_eq!(a.len(), CUE_CHANNELS * w * h);
     let pair = Pair { a, b, w, h, intr };
+    let init = cfg.clamp(init);
     let mut m = init;
     if pair.valid_set(m, cfg).iter().filter(|&&v| v).count() < 32 {
         return init;
@@ -199,11 +220,14 @@ pub fn refine_pose(
             let Some(delta) = solve3(a, [-jtr[0], -jtr[1], -jtr[2]]) else {
                 break;
             };
-            let cand = [
+            let cand = cfg.clamp([
                 m[0] + delta[0] as f32,
                 m[1] + delta[1] as f32,
                 m[2] + delta[2] as f32,
-            ];
+            ]);
+            if cand == m {
+                break;
+            }
             let (now, then, shared) = pair.compare(m, cand, cfg);
             if shared >= 32 && then < now {
                 m = cand;
@@ -272,6 +296,62 @@ pub fn half_cues(c: &[f32], w: usize, h: usize) -> (Vec<f32>, usize, usize) {
     (out, w2, h2)
 }
 
+/// Cue pyramids of a pair, finest first: `levels` levels at most, none coarser than 16 px.
+type Pyramid = Vec<(Vec<f32>, Vec<f32>, usize, usize)>;
+
+fn pyramid(a: &[f32], b: &[f32], w: usize, h: usize, levels: usize) -> Pyramid {
+    let mut pyr = vec![(a.to_vec(), b.to_vec(), w, h)];
+    for _ in 1..levels.max(1) {
+        let (pa, pb, pw, ph) = pyr.last().unwrap();
+        if *pw < 16 || *ph < 16 {
+            break;
+        }
+        let (na, nw, nh) = half_cues(pa, *pw, *ph);
+        let (nb, _, _) = half_cues(pb, *pw, *ph);
+        pyr.push((na, nb, nw, nh));
+    }
+    pyr
+}
+
+/// Refines `m` through the levels of `pyr` from index `from` down to the finest.
+fn refine_down(
+    pyr: &Pyramid,
+    from: usize,
+    hfov_deg: f32,
+    m: [f32; 3],
+    cfg: &RefineConfig,
+) -> [f32; 3] {
+    let mut m = m;
+    for (pa, pb, pw, ph) in pyr[..=from].iter().rev() {
+        let intr = Intrinsics::from_hfov(*pw, *ph, hfov_deg);
+        m = refine_pose(pa, pb, *pw, *ph, intr, m, cfg);
+    }
+    m
+}
+
+/// Whether `cand` has a lower robust cost than `best` on the pixels both keep valid (at least
+/// a quarter of the image), at pyramid level `level`.
+fn beats(
+    pyr: &Pyramid,
+    level: usize,
+    hfov_deg: f32,
+    best: [f32; 3],
+    cand: [f32; 3],
+    cfg: &RefineConfig,
+) -> bool {
+    let (pa, pb, pw, ph) = &pyr[level];
+    let intr = Intrinsics::from_hfov(*pw, *ph, hfov_deg);
+    let pair = Pair {
+        a: pa,
+        b: pb,
+        w: *pw,
+        h: *ph,
+        intr,
+    };
+    let (now, then, shared) = pair.compare(best, cand, cfg);
+    4 * shared >= pw * ph && then < now
+}
+
 /// Coarse to fine: `levels` pyramid levels (1 = full resolution only), refining at the coarsest
 /// first, where a wrong start of several pixels is still inside the basin.
 #[allow(clippy::too_many_arguments)]
@@ -285,20 +365,69 @@ pub fn refine_pose_pyramid(
     cfg: &RefineConfig,
     levels: usize,
 ) -> [f32; 3] {
-    let mut pyr = vec![(a.to_vec(), b.to_vec(), w, h)];
-    for _ in 1..levels.max(1) {
-        let (pa, pb, pw, ph) = pyr.last().unwrap();
-        if *pw < 16 || *ph < 16 {
-            break;
+    let pyr = pyramid(a, b, w, h, levels);
+    refine_down(&pyr, pyr.len() - 1, hfov_deg, init, cfg)
+}
+
+/// Start poses that cover what one action can do when the network's estimate is off by more
+/// than the basin (a turn read the wrong way, a forward step read as none): standing, the
+/// forward step, and turns of 1 and 2 nominal steps either way. From the action space, not data.
+pub fn action_space_starts(forward_step_m: f32, turn_step_rad: f32) -> Vec<[f32; 3]> {
+    let mut v = vec![[0.0, 0.0, 0.0], [0.0, -forward_step_m, 0.0]];
+    for k in [1.0f32, 2.0] {
+        v.push([0.0, 0.0, k * turn_step_rad]);
+        v.push([0.0, 0.0, -k * turn_step_rad]);
+    }
+    v
+}
+
+/// Multi-hypothesis refinement: the network's estimate `init` refined coarse to fine as in
+/// [`refine_pose_pyramid`], and every pose of `starts` refined at the coarsest level; the best
+/// coarse hypothesis, when it beats the network's there, is refined down too, and the finer of
+/// the two final poses wins at full resolution. Every decision is on the robust photometric cost
+/// alone (no labels).
+#[allow(clippy::too_many_arguments)]
+pub fn refine_pose_multistart(
+    a: &[f32],
+    b: &[f32],
+    w: usize,
+    h: usize,
+    hfov_deg: f32,
+    init: [f32; 3],
+    starts: &[[f32; 3]],
+    cfg: &RefineConfig,
+    levels: usize,
+) -> [f32; 3] {
+    let pyr = pyramid(a, b, w, h, levels);
+    let top = pyr.len() - 1;
+    let (pa, pb, pw, ph) = &pyr[top];
+    let intr = Intrinsics::from_hfov(*pw, *ph, hfov_deg);
+    let coarse = |m: [f32; 3]| refine_pose(pa, pb, *pw, *ph, intr, m, cfg);
+    let net_coarse = coarse(init);
+    let mut best: Option<[f32; 3]> = None;
+    for &s in starts {
+        let c = coarse(s);
+        let incumbent = best.unwrap_or(net_coarse);
+        if beats(&pyr, top, hfov_deg, incumbent, c, cfg) {
+            best = Some(c);
         }
-        let (na, nw, nh) = half_cues(pa, *pw, *ph);
-        let (nb, _, _) = half_cues(pb, *pw, *ph);
-        pyr.push((na, nb, nw, nh));
     }
-    let mut m = init;
-    for (pa, pb, pw, ph) in pyr.iter().rev() {
-        let intr = Intrinsics::from_hfov(*pw, *ph, hfov_deg);
-        m = refine_pose(pa, pb, *pw, *ph, intr, m, cfg);
+    let from_net = if top == 0 {
+        net_coarse
+    } else {
+        refine_down(&pyr, top - 1, hfov_deg, net_coarse, cfg)
+    };
+    let Some(alt) = best else {
+        return from_net;
+    };
+    let from_alt = if top == 0 {
+        alt
+    } else {
+        refine_down(&pyr, top - 1, hfov_deg, alt, cfg)
+    };
+    if beats(&pyr, 0, hfov_deg, from_net, from_alt, cfg) {
+        from_alt
+    } else {
+        from_net
     }
-    m
 }
