@@ -1,12 +1,166 @@
 //! CPU fast path for 2-D convolution (NCHW input, OIHW weights): im2col + `gemm` matmul for the
 //! forward pass and for both gradients, wrapped as candle custom ops so autograd keeps working.
 
-use super::im2col::{col2im, im2col, inner_par, matmul, split_over_batch, threads, Elem, Geom};
+use super::im2col::{
+    col2im, col2im_ld, im2col, im2col_ld, inner_par, matmul, split_over_batch, threads, Elem, Geom,
+};
 use candle_core::{bail, CpuStorage, CustomOp2, Layout, Result, Shape, Tensor};
+use gemm::Parallelism;
 use rayon::prelude::*;
+use std::cell::Cell;
+
+/// How the fast convolution lays out its matrix products.
+#[derive(Clone, Copy, Debug, PartialEq, Eq)]
+pub enum ConvStrategy {
+    /// One gemm per image, images spread over the threads: best for large maps.
+    PerImage,
+    /// The whole batch unfolded into one [k][n*p] matrix and one gemm spread over the threads:
+    /// best for the late layers' small maps, where per-image products are tiny and badly shaped.
+    Batched,
+    /// Per image for maps of at least `AUTO_MIN_PIXELS` output pixels, batched below.
+    Auto,
+}
+
+/// Output pixels per image from which `Auto` goes per image. From the per-shape table of
+/// `cargo xtask bench train-step --detail --conv per-image|batched` (BENCHMARKS.md): batched wins
+/// only on the 2x2 maps (the 3x3 256->256 convs: 21 -> 45 GFLOP/s); at 4x4 and above, per-image
+/// products keep their unfolding in cache and win (the 7x7 stem: 46 against 19 GFLOP/s).
+pub const AUTO_MIN_PIXELS: usize = 16;
+
+thread_local! {
+    static STRATEGY: Cell<ConvStrategy> = const { Cell::new(ConvStrategy::Auto) };
+}
+
+/// Sets the fast convolution's strategy (default `Auto`) for the ops this thread calls (the op
+/// dispatch happens on the caller's thread); for benchmarks and tests.
+pub fn set_conv_strategy(s: ConvStrategy) {
+    STRATEGY.with(|c| c.set(s));
+}
+
+/// Whether this convolution runs batched under the current strategy.
+fn batched_layout(g: &Geom) -> bool {
+    match STRATEGY.with(|c| c.get()) {
+        ConvStrategy::PerImage => false,
+        ConvStrategy::Batched => true,
+        ConvStrategy::Auto => g.p() < AUTO_MIN_PIXELS || !split_over_batch(g.n),
+    }
+}
+
+fn all_threads() -> Parallelism {
+    if threads() == 1 {
+        Parallelism::None
+    } else {
+        Parallelism::Rayon(threads())
+    }
+}
+
+/// The whole batch's unfolding, col[k][n*p], built per input channel in parallel (the rows of one
+/// channel are contiguous in col).
+fn im2col_batch<T: Elem>(g: &Geom, x: &[T]) -> Vec<T> {
+    let (p, ld, hw, taps) = (g.p(), g.n * g.p(), g.h * g.w, g.kh * g.kw);
+    let g1 = Geom { c: 1, ..*g };
+    let mut col = vec![T::ZERO; g.k() * ld];
+    col.par_chunks_mut(taps * ld)
+        .enumerate()
+        .for_each(|(c, rows)| {
+            for img in 0..g.n {
+                im2col_ld(
+                    &g1,
+                    &x[(img * g.c + c) * hw..][..hw],
+                    &mut rows[img * p..],
+                    ld,
+                );
+            }
+        });
+    col
+}
+
+/// dY[n][o][p] as one [o][n*p] matrix.
+fn rows_by_channel<T: Elem>(g: &Geom, dy: &[T]) -> Vec<T> {
+    let (p, ld) = (g.p(), g.n * g.p());
+    let mut t = vec![T::ZERO; g.o * ld];
+    t.par_chunks_mut(ld).enumerate().for_each(|(o, row)| {
+        for img in 0..g.n {
+            row[img * p..(img + 1) * p].copy_from_slice(&dy[(img * g.o + o) * p..][..p]);
+        }
+    });
+    t
+}
+
+fn forward_batched<T: Elem>(g: &Geom, x: &[T], w: &[T]) -> Vec<T> {
+    let (k, p, ld) = (g.k(), g.p(), g.n * g.p());
+    let col = im2col_batch(g, x);
+    let mut yt = vec![T::ZERO; g.o * ld];
+    matmul(
+        (g.o, ld, k),
+        &mut yt,
+        (ld, 1),
+        false,
+        w,
+        (k, 1),
+        &col,
+        (ld, 1),
+        all_threads(),
+    );
+    let mut y = vec![T::ZERO; g.n * g.o * p];
+    y.par_chunks_mut(g.o * p)
+        .enumerate()
+        .for_each(|(img, y_img)| {
+            for o in 0..g.o {
+                y_img[o * p..(o + 1) * p].copy_from_slice(&yt[o * ld + img * p..][..p]);
+            }
+        });
+    y
+}
+
+fn grad_input_batched<T: Elem>(g: &Geom, dy: &[T], w: &[T]) -> Vec<T> {
+    let (k, p, ld, hw, taps) = (g.k(), g.p(), g.n * g.p(), g.h * g.w, g.kh * g.kw);
+    let dyt = rows_by_channel(g, dy);
+    let mut dcol = vec![T::ZERO; k * ld];
+    matmul(
+        (k, ld, g.o),
+        &mut dcol,
+        (ld, 1),
+        false,
+        w,
+        (1, k),
+        &dyt,
+        (ld, 1),
+        all_threads(),
+    );
+    let g1 = Geom { c: 1, ..*g };
+    let mut dx = vec![T::ZERO; g.n * g.c * hw];
+    dx.par_chunks_mut(hw).enumerate().for_each(|(ic, plane)| {
+        let (img, c) = (ic / g.c, ic % g.c);
+        col2im_ld(&g1, &dcol[c * taps * ld + img * p..], plane, ld);
+    });
+    dx
+}
+
+fn grad_weight_batched<T: Elem>(g: &Geom, x: &[T], dy: &[T]) -> Vec<T> {
+    let (k, ld) = (g.k(), g.n * g.p());
+    let col = im2col_batch(g, x);
+    let dyt = rows_by_channel(g, dy);
+    let mut dw = vec![T::ZERO; g.o * k];
+    matmul(
+        (g.o, k, ld),
+        &mut dw,
+        (k, 1),
+        false,
+        &dyt,
+        (ld, 1),
+        &col,
+        (1, ld),
+        all_threads(),
+    );
+    dw
+}
 
 /// y[n][o][p] = W[o][k] * col_n[k][p].
 pub(crate) fn forward<T: Elem>(g: &Geom, x: &[T], w: &[T]) -> Vec<T> {
+    if batched_layout(g) {
+        return forward_batched(g, x, w);
+    }
     let (k, p) = (g.k(), g.p());
     let mut y = vec![T::ZERO; g.n * g.o * p];
     let batched = split_over_batch(g.n);
@@ -35,6 +189,9 @@ pub(crate) fn forward<T: Elem>(g: &Geom, x: &[T], w: &[T]) -> Vec<T> {
 
 /// grad_x[n] = col2im(W^T[k][o] * dY_n[o][p]).
 pub(crate) fn grad_input<T: Elem>(g: &Geom, dy: &[T], w: &[T]) -> Vec<T> {
+    if batched_layout(g) {
+        return grad_input_batched(g, dy, w);
+    }
     let (k, p, img_len) = (g.k(), g.p(), g.c * g.h * g.w);
     let mut dx = vec![T::ZERO; g.n * img_len];
     let batched = split_over_batch(g.n);
@@ -65,6 +222,9 @@ pub(crate) fn grad_input<T: Elem>(g: &Geom, dy: &[T], w: &[T]) -> Vec<T> {
 /// grad_w[o][k] = sum_n dY_n[o][p] * col_n^T[p][k]; each thread sums its share of the batch into
 /// its own buffer, and the buffers are added at the end (so no locking on the shared result).
 pub(crate) fn grad_weight<T: Elem>(g: &Geom, x: &[T], dy: &[T]) -> Vec<T> {
+    if batched_layout(g) {
+        return grad_weight_batched(g, x, dy);
+    }
     let (k, p, img_len) = (g.k(), g.p(), g.c * g.h * g.w);
     let batched = split_over_batch(g.n);
     let chunks = if batched { threads() } else { 1 };
@@ -172,9 +332,18 @@ impl CustomOp2 for Conv2dOp {
     ) -> Result<(Option<Tensor>, Option<Tensor>)> {
         // The incoming gradient may be a broadcast or a transposed view; the kernels want rows.
         let dy = dy.contiguous()?;
-        let dx = dy.apply_op2_no_bwd(w, &Conv2dGradInput(self.0))?;
-        let dw = x.apply_op2_no_bwd(&dy, &Conv2dGradWeight(self.0))?;
-        Ok((Some(dx), Some(dw)))
+        // The first layer's input is data: nothing upstream wants its gradient, so skip it.
+        let dx = if x.track_op() {
+            Some(dy.apply_op2_no_bwd(w, &Conv2dGradInput(self.0))?)
+        } else {
+            None
+        };
+        let dw = if w.track_op() {
+            Some(x.apply_op2_no_bwd(&dy, &Conv2dGradWeight(self.0))?)
+        } else {
+            None
+        };
+        Ok((dx, dw))
     }
 }
 

@@ -2,7 +2,9 @@
 //! against central finite differences, the switch, and the fallbacks.
 
 use super::test_util::{det, rel_err};
-use super::{conv2d, conv2d_fast, conv2d_plain, fast_ops, set_fast_ops};
+use super::{
+    conv2d, conv2d_fast, conv2d_plain, fast_ops, set_conv_strategy, set_fast_ops, ConvStrategy,
+};
 use candle_core::{DType, Device, Result, Tensor, Var};
 
 /// (batch, in channels, height, width, out channels, kernel h, kernel w, stride, padding).
@@ -58,33 +60,44 @@ fn grads(conv: ConvFn, case: Case, dtype: DType) -> Result<[Tensor; 4]> {
 
 #[test]
 fn fast_forward_matches_plain_candle_on_odd_shapes() -> Result<()> {
-    for (dtype, tol) in [(DType::F32, 1e-4), (DType::F64, 1e-12)] {
-        for case in CASES {
-            let (x, w) = inputs(case, dtype)?;
-            let fast = conv2d_fast(&x, &w, case.7, case.8)?;
-            let plain = conv2d_plain(&x, &w, case.7, case.8)?;
-            let err = rel_err(&fast, &plain)?;
-            assert!(err <= tol, "{dtype:?} case {case:?}: relative error {err}");
+    for strategy in [ConvStrategy::PerImage, ConvStrategy::Batched] {
+        set_conv_strategy(strategy);
+        for (dtype, tol) in [(DType::F32, 1e-4), (DType::F64, 1e-12)] {
+            for case in CASES {
+                let (x, w) = inputs(case, dtype)?;
+                let fast = conv2d_fast(&x, &w, case.7, case.8)?;
+                let plain = conv2d_plain(&x, &w, case.7, case.8)?;
+                let err = rel_err(&fast, &plain)?;
+                assert!(
+                    err <= tol,
+                    "{strategy:?} {dtype:?} case {case:?}: relative error {err}"
+                );
+            }
         }
     }
+    set_conv_strategy(ConvStrategy::Auto);
     Ok(())
 }
 
 #[test]
 fn fast_gradients_match_plain_candle_gradients() -> Result<()> {
-    for (dtype, tol) in [(DType::F32, 1e-4), (DType::F64, 1e-12)] {
-        for case in CASES {
-            let fast = grads(conv2d_fast, case, dtype)?;
-            let plain = grads(conv2d_plain, case, dtype)?;
-            for (i, (f, p)) in fast.iter().zip(&plain).enumerate() {
-                let err = rel_err(f, p)?;
-                assert!(
-                    err <= tol,
-                    "{dtype:?} case {case:?} gradient {i}: relative error {err}"
-                );
+    for strategy in [ConvStrategy::PerImage, ConvStrategy::Batched] {
+        set_conv_strategy(strategy);
+        for (dtype, tol) in [(DType::F32, 1e-4), (DType::F64, 1e-12)] {
+            for case in CASES {
+                let fast = grads(conv2d_fast, case, dtype)?;
+                let plain = grads(conv2d_plain, case, dtype)?;
+                for (i, (f, p)) in fast.iter().zip(&plain).enumerate() {
+                    let err = rel_err(f, p)?;
+                    assert!(
+                        err <= tol,
+                        "{strategy:?} {dtype:?} case {case:?} gradient {i}: relative error {err}"
+                    );
+                }
             }
         }
     }
+    set_conv_strategy(ConvStrategy::Auto);
     Ok(())
 }
 
@@ -201,5 +214,22 @@ fn switch_defaults_on_and_off_gives_plain_candle() -> Result<()> {
     );
     let err = rel_err(&conv2d(&x, &w, 1, 1)?, &plain)?;
     assert!(err <= 1e-4, "relative error {err}");
+    Ok(())
+}
+
+/// A data input (not a variable, as the first layer's frames) gets no gradient, and the weight's
+/// gradient is the same as when the input is tracked.
+#[test]
+fn untracked_input_skips_its_gradient_only() -> Result<()> {
+    let case = CASES[3];
+    let (x, w) = inputs(case, DType::F64)?;
+    let wv = Var::from_tensor(&w)?;
+    let y = conv2d_fast(&x, wv.as_tensor(), case.7, case.8)?;
+    let r = det(y.dims(), 3, DType::F64)?;
+    let g = (&y * &r)?.sum_all()?.backward()?;
+    assert!(g.get(&x).is_none());
+    let tracked = grads(conv2d_plain, case, DType::F64)?;
+    let err = rel_err(g.get(wv.as_tensor()).expect("weight gradient"), &tracked[1])?;
+    assert!(err <= 1e-12, "relative error {err}");
     Ok(())
 }

@@ -150,7 +150,13 @@ pub(super) fn matmul<T: Elem>(
 /// Unfolds one image x[c][h][w] into col[k][p]: col row (c, ki, kj) holds, for every output pixel,
 /// the input value that kernel tap multiplies (zero in the padding).
 pub(super) fn im2col<T: Elem>(g: &Geom, x: &[T], col: &mut [T]) {
-    let (p, s) = (g.p(), g.stride);
+    im2col_ld(g, x, col, g.p())
+}
+
+/// `im2col` into a matrix whose rows are `ld` apart (>= p): the whole batch's unfolding is one
+/// [k][n*p] matrix, image i in columns i*p..(i+1)*p.
+pub(super) fn im2col_ld<T: Elem>(g: &Geom, x: &[T], col: &mut [T], ld: usize) {
+    let (p, s) = (ld, g.stride);
     for c in 0..g.c {
         for ki in 0..g.kh {
             for kj in 0..g.kw {
@@ -185,7 +191,12 @@ pub(super) fn im2col<T: Elem>(g: &Geom, x: &[T], col: &mut [T]) {
 
 /// The adjoint of `im2col`: adds every col entry back onto the input pixel it was read from.
 pub(super) fn col2im<T: Elem>(g: &Geom, col: &[T], x: &mut [T]) {
-    let (p, s) = (g.p(), g.stride);
+    col2im_ld(g, col, x, g.p())
+}
+
+/// `col2im` from a matrix whose rows are `ld` apart (see `im2col_ld`).
+pub(super) fn col2im_ld<T: Elem>(g: &Geom, col: &[T], x: &mut [T], ld: usize) {
+    let (p, s) = (ld, g.stride);
     x.fill(T::ZERO);
     for c in 0..g.c {
         for ki in 0..g.kh {

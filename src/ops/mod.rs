@@ -15,6 +15,7 @@ mod softmax;
 mod test_util;
 mod warp;
 
+pub use conv2d::{set_conv_strategy, ConvStrategy, AUTO_MIN_PIXELS};
 pub use softmax::{softmax_expectation, softmax_expectation_fast, softmax_expectation_plain};
 pub use warp::{bilinear_sample, bilinear_sample_fast, bilinear_sample_plain, inside_mask};
 

@@ -51,12 +51,24 @@ impl Optimizer {
     /// One update with learning rate `lr` from the gradients of `loss`.
     pub fn backward_step(&mut self, loss: &Tensor, lr: f64) -> Result<()> {
         let grads = loss.backward()?;
+        self.step(&grads, lr)
+    }
+
+    /// One update with learning rate `lr` from `grads` (parameters without a gradient keep
+    /// their value and state). f32 parameters take one fused pass over their data; others go
+    /// through the same rule as candle tensor ops.
+    pub fn step(&mut self, grads: &candle_core::backprop::GradStore, lr: f64) -> Result<()> {
         self.steps += 1;
         let t = self.steps as i32;
-        for (i, (_, p)) in self.params.iter().enumerate() {
+        for i in 0..self.params.len() {
+            let p = self.params[i].1.clone();
             let Some(g) = grads.get(p.as_tensor()) else {
                 continue;
             };
+            if p.dtype() == candle_core::DType::F32 {
+                self.fused_step_f32(i, g, lr)?;
+                continue;
+            }
             match self.kind {
                 OptimizerKind::RmsProp => {
                     let (alpha, eps) = (0.99, 1e-8);
@@ -78,6 +90,46 @@ impl Optimizer {
                 }
             }
         }
+        Ok(())
+    }
+
+    /// The update of parameter `i` in one pass over plain f32 slices (the same arithmetic as
+    /// the tensor path, in f64 per element for the bias corrections).
+    fn fused_step_f32(&mut self, i: usize, g: &Tensor, lr: f64) -> Result<()> {
+        let p = &self.params[i].1;
+        let shape = p.shape().clone();
+        let flat = |t: &Tensor| -> Result<Vec<f32>> { Ok(t.flatten_all()?.to_vec1::<f32>()?) };
+        let (g, mut w) = (
+            flat(&g.to_dtype(candle_core::DType::F32)?)?,
+            flat(p.as_tensor())?,
+        );
+        let mut v = flat(&self.v[i])?;
+        let dev = p.device().clone();
+        match self.kind {
+            OptimizerKind::RmsProp => {
+                let (alpha, eps, lr) = (0.99f32, 1e-8f32, lr as f32);
+                for ((w, v), g) in w.iter_mut().zip(&mut v).zip(&g) {
+                    *v = alpha * *v + (1.0 - alpha) * g * g;
+                    *w -= lr * (g / (v.sqrt() + eps));
+                }
+            }
+            OptimizerKind::Adam => {
+                let t = self.steps as i32;
+                let (b1, b2, eps) = (0.9f32, 0.999f32, 1e-8f32);
+                let c1 = (1.0 - 0.9f64.powi(t)) as f32;
+                let c2 = (1.0 - 0.999f64.powi(t)) as f32;
+                let lr = lr as f32;
+                let mut m = flat(&self.m[i])?;
+                for (((w, m), v), g) in w.iter_mut().zip(&mut m).zip(&mut v).zip(&g) {
+                    *m = b1 * *m + (1.0 - b1) * g;
+                    *v = b2 * *v + (1.0 - b2) * g * g;
+                    *w -= lr * ((*m / c1) / ((*v / c2).sqrt() + eps));
+                }
+                self.m[i] = Tensor::from_vec(m, shape.clone(), &dev)?;
+            }
+        }
+        self.v[i] = Tensor::from_vec(v, shape.clone(), &dev)?;
+        p.set(&Tensor::from_vec(w, shape, &dev)?)?;
         Ok(())
     }
 
@@ -159,6 +211,55 @@ mod tests {
             assert_eq!(
                 a.as_tensor().to_vec1::<f32>().unwrap(),
                 b.as_tensor().to_vec1::<f32>().unwrap()
+            );
+        }
+    }
+
+    /// The fused f32 update follows the same rule as the tensor path (run here in f64).
+    #[test]
+    fn fused_f32_step_matches_the_tensor_rule() {
+        let dev = Device::Cpu;
+        for kind in [OptimizerKind::RmsProp, OptimizerKind::Adam] {
+            let init: Vec<f64> = (0..37)
+                .map(|i| ((i * 7919) % 23) as f64 / 5.0 - 2.0)
+                .collect();
+            let run = |dtype: candle_core::DType| -> Vec<f64> {
+                let x = Var::from_tensor(
+                    &Tensor::new(init.as_slice(), &dev)
+                        .unwrap()
+                        .to_dtype(dtype)
+                        .unwrap(),
+                )
+                .unwrap();
+                let mut o = Optimizer::new(kind, vec![("x".into(), x.clone())]).unwrap();
+                for _ in 0..30 {
+                    // A loss with a different curvature per entry.
+                    let w = Tensor::arange(1.0, 38.0, &dev)
+                        .unwrap()
+                        .to_dtype(dtype)
+                        .unwrap();
+                    let l = (x.as_tensor().sqr().unwrap() * w)
+                        .unwrap()
+                        .sum_all()
+                        .unwrap();
+                    o.backward_step(&l, 0.01).unwrap();
+                }
+                x.as_tensor()
+                    .to_dtype(candle_core::DType::F64)
+                    .unwrap()
+                    .to_vec1::<f64>()
+                    .unwrap()
+            };
+            let (a, b) = (run(candle_core::DType::F32), run(candle_core::DType::F64));
+            for (x, y) in a.iter().zip(&b) {
+                assert!(
+                    (x - y).abs() <= 1e-4 * (1.0 + y.abs()),
+                    "{kind:?}: {x} vs {y}"
+                );
+            }
+            assert!(
+                a.iter().zip(&init).any(|(x, y)| (x - y).abs() > 0.1),
+                "{kind:?} moved"
             );
         }
     }

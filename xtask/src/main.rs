@@ -46,9 +46,13 @@ enum Cmd {
         /// Seconds per resolution.
         #[arg(long, default_value_t = 5.0)]
         seconds: f64,
-        /// Also print where one thread's time goes (render: scan conversion vs shading).
+        /// Also print where one thread's time goes (render: scan conversion vs shading;
+        /// train-step: every convolution shape on its own row).
         #[arg(long)]
         detail: bool,
+        /// train-step: the fast convolution's layout, auto, per-image or batched.
+        #[arg(long, default_value = "auto")]
+        conv: String,
     },
 }
 
@@ -64,10 +68,19 @@ fn main() -> Result<()> {
             scene,
             seconds,
             detail,
+            conv,
         } => match name.as_str() {
             "render" => bench_render(&scene, seconds, detail),
             "conv2d" => bench_conv2d(seconds),
-            "train-step" => train_step::bench(res, width, batch, plain, seconds),
+            "train-step" => {
+                uvonav::ops::set_conv_strategy(match conv.as_str() {
+                    "auto" => uvonav::ops::ConvStrategy::Auto,
+                    "per-image" => uvonav::ops::ConvStrategy::PerImage,
+                    "batched" => uvonav::ops::ConvStrategy::Batched,
+                    other => bail!("--conv: '{other}' (known: auto, per-image, batched)"),
+                });
+                train_step::bench(res, width, batch, plain, seconds, detail)
+            }
             other => bail!("unknown benchmark '{other}' (known: render, conv2d, train-step)"),
         },
     }

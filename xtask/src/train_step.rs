@@ -46,7 +46,14 @@ fn synthetic_batch(b: usize, res: usize, dev: &Device) -> Result<Batch> {
     })
 }
 
-pub fn bench(res: usize, width: usize, batch: usize, plain: bool, seconds: f64) -> Result<()> {
+pub fn bench(
+    res: usize,
+    width: usize,
+    batch: usize,
+    plain: bool,
+    seconds: f64,
+    detail: bool,
+) -> Result<()> {
     ops::set_fast_ops(!plain);
     let dev = Device::Cpu;
     let cfg = NetConfig {
@@ -70,7 +77,8 @@ pub fn bench(res: usize, width: usize, batch: usize, plain: bool, seconds: f64) 
     let noise = Tensor::zeros((batch, 1, res, res), DType::F32, &dev)?;
     // Phases: network forward, loss forward, backward + Adam.
     let mut steps = Vec::new();
-    let (mut t_net, mut t_loss, mut t_bwd) = (Vec::new(), Vec::new(), Vec::new());
+    let (mut t_net, mut t_loss, mut t_bwd, mut t_adam) =
+        (Vec::new(), Vec::new(), Vec::new(), Vec::new());
     let mut calls = Vec::new();
     let t0 = Instant::now();
     let mut i = 0;
@@ -93,14 +101,18 @@ pub fn bench(res: usize, width: usize, batch: usize, plain: bool, seconds: f64) 
         let (loss, _) = res_loss?;
         let tl = s.elapsed().as_secs_f64();
         let s = Instant::now();
-        opt.backward_step(&loss, 1e-4)?;
+        let grads = loss.backward()?;
         let tb = s.elapsed().as_secs_f64();
+        let s = Instant::now();
+        opt.step(&grads, 1e-4)?;
+        let ta = s.elapsed().as_secs_f64();
         if i > 0 {
             // The first step warms up allocations and thread pools.
-            steps.push(tl + tb);
+            steps.push(tl + tb + ta);
             t_net.push(tn);
             t_loss.push((tl - tn).max(0.0));
             t_bwd.push(tb);
+            t_adam.push(ta);
         }
         calls = c;
         i += 1;
@@ -111,20 +123,21 @@ pub fn bench(res: usize, width: usize, batch: usize, plain: bool, seconds: f64) 
         batch as f64 / step
     );
     println!(
-        "  {} ops, {:.2}M parameters, {} threads; step {:.1} ms = network forward {:.1} + loss forward {:.1} + backward and Adam {:.1} (medians)",
+        "  {} ops, {:.2}M parameters, {} threads; step {:.1} ms = network forward {:.1} + loss forward {:.1} + backward {:.1} + Adam {:.1} (medians)",
         if plain { "plain candle" } else { "fast" },
         n_params as f64 / 1e6,
         rayon::current_num_threads(),
         step * 1e3,
         median(t_net) * 1e3,
         median(t_loss) * 1e3,
-        median(t_bwd) * 1e3
+        median(t_bwd) * 1e3,
+        median(t_adam) * 1e3
     );
-    op_table(&calls, seconds.min(3.0))
+    op_table(&calls, seconds.min(3.0), detail)
 }
 
 /// Replays each recorded op alone (forward + backward through a random projection), per kind.
-fn op_table(calls: &[OpCall], seconds: f64) -> Result<()> {
+fn op_table(calls: &[OpCall], seconds: f64, detail: bool) -> Result<()> {
     let dev = Device::Cpu;
     let time = |f: &dyn Fn() -> Result<()>| -> Result<f64> {
         f()?;
@@ -142,6 +155,7 @@ fn op_table(calls: &[OpCall], seconds: f64) -> Result<()> {
     let var =
         |d: &[usize]| -> Result<Var> { Ok(Var::from_tensor(&Tensor::randn(0f32, 1.0, d, &dev)?)?) };
     let mut rows: Vec<(&str, usize, f64, f64)> = Vec::new();
+    let mut shapes: Vec<(String, usize, f64, f64)> = Vec::new();
     let mut add = |kind: &'static str, t: f64, flops: f64| {
         if let Some(r) = rows.iter_mut().find(|r| r.0 == kind) {
             r.1 += 1;
@@ -167,6 +181,17 @@ fn op_table(calls: &[OpCall], seconds: f64) -> Result<()> {
                 // Forward + two gradients = 3x the forward's multiply-adds.
                 let flops = 3.0 * 2.0 * (x[0] * w[0] * oh * ow * w[1] * w[2] * w[3]) as f64;
                 add("conv2d", t, flops);
+                let key = format!(
+                    "{}x{}x{}x{} * {}x{}x{}x{} /{s} p{p}",
+                    x[0], x[1], x[2], x[3], w[0], w[1], w[2], w[3]
+                );
+                if let Some(r) = shapes.iter_mut().find(|r| r.0 == key) {
+                    r.1 += 1;
+                    r.2 += t;
+                    r.3 += flops;
+                } else {
+                    shapes.push((key, 1, t, flops));
+                }
             }
             OpCall::GroupNorm { x, groups, relu } => {
                 let xv = var(x)?;
@@ -229,6 +254,12 @@ fn op_table(calls: &[OpCall], seconds: f64) -> Result<()> {
             "       -".into()
         };
         println!("  {k:<44} {n:5} {:10.2} {g}", t * 1e3);
+    }
+    if detail {
+        println!("  conv2d by shape (x * w /stride pad)             calls   total ms   GFLOP/s");
+        for (k, n, t, f) in shapes {
+            println!("  {k:<44} {n:5} {:10.2} {:8.1}", t * 1e3, f / t / 1e9);
+        }
     }
     println!("  machine limit: about 128 GFLOP/s single precision (2 AVX2+FMA cores at ~2 GHz)");
     Ok(())
