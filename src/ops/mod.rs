@@ -11,12 +11,14 @@ mod im2col;
 mod norm_pool_tests;
 mod pool;
 mod softmax;
+mod ssim;
 #[cfg(test)]
 mod test_util;
 mod warp;
 
 pub use conv2d::{set_conv_strategy, ConvStrategy, AUTO_MIN_PIXELS};
 pub use softmax::{softmax_expectation, softmax_expectation_fast, softmax_expectation_plain};
+pub use ssim::{ssim_dissimilarity_fast, ssim_dissimilarity_plain};
 pub use warp::{bilinear_sample, bilinear_sample_fast, bilinear_sample_plain, inside_mask};
 
 use candle_core::{DType, Result, Tensor};
@@ -73,6 +75,16 @@ fn note(c: impl FnOnce() -> OpCall) {
             v.push(c());
         }
     });
+}
+
+/// SSIM dissimilarity (1 - SSIM) / 2 clamped to [0, 1], per pixel and channel, 3x3 reflect-padded
+/// windows, of (B, C, H, W) images.
+pub fn ssim_dissimilarity(x: &Tensor, y: &Tensor) -> Result<Tensor> {
+    if fast_ops() {
+        ssim_dissimilarity_fast(x, y)
+    } else {
+        ssim_dissimilarity_plain(x, y)
+    }
 }
 
 /// Chooses the fast CPU ops (true) or plain candle (false) for every op in this module.

@@ -55,35 +55,7 @@ impl Default for LossConfig {
 /// Error of an invalid candidate, so the minimum never picks it.
 const INVALID: f64 = 1e4;
 
-/// Reflect-padded 3x3 box mean of (B, C, H, W).
-fn box3(x: &Tensor) -> Result<Tensor> {
-    let (_, _, h, w) = x.dims4()?;
-    let x = Tensor::cat(&[x.narrow(2, 1, 1)?, x.clone(), x.narrow(2, h - 2, 1)?], 2)?;
-    let rows = ((x.narrow(2, 0, h)? + x.narrow(2, 1, h)?)? + x.narrow(2, 2, h)?)?;
-    let x = Tensor::cat(
-        &[
-            rows.narrow(3, 1, 1)?,
-            rows.clone(),
-            rows.narrow(3, w - 2, 1)?,
-        ],
-        3,
-    )?;
-    let s = ((x.narrow(3, 0, w)? + x.narrow(3, 1, w)?)? + x.narrow(3, 2, w)?)?;
-    s.affine(1.0 / 9.0, 0.0)
-}
-
-/// SSIM dissimilarity (1 - SSIM) / 2 clamped to [0, 1], per pixel and channel, 3x3 windows.
-pub fn ssim_dissimilarity(x: &Tensor, y: &Tensor) -> Result<Tensor> {
-    let (c1, c2) = (0.01f64.powi(2), 0.03f64.powi(2));
-    let (mx, my) = (box3(x)?, box3(y)?);
-    let (mx2, my2, mxy) = (mx.sqr()?, my.sqr()?, (&mx * &my)?);
-    let sx = (box3(&x.sqr()?)? - &mx2)?;
-    let sy = (box3(&y.sqr()?)? - &my2)?;
-    let sxy = (box3(&(x * y)?)? - &mxy)?;
-    let num = (mxy.affine(2.0, c1)? * sxy.affine(2.0, c2)?)?;
-    let den = ((mx2 + my2)?.affine(1.0, c1)? * (sx + sy)?.affine(1.0, c2)?)?;
-    (num / den)?.affine(-0.5, 0.5)?.clamp(0.0, 1.0)
-}
+pub use crate::ops::ssim_dissimilarity;
 
 /// Photometric error (B, 1, H, W) of `src` (B, 7, H, W) against `tgt` (B, 7, H, W);
 /// `point_depth` (B, 1, H, W) is what the source's depth should read at each pixel.
@@ -257,38 +229,5 @@ mod tests {
         let y = Tensor::rand(0f32, 1f32, (2, 3, 7, 9), &dev).unwrap();
         let d = ssim_dissimilarity(&x, &y).unwrap();
         assert!(d.mean_all().unwrap().to_scalar::<f32>().unwrap() > 0.1);
-    }
-
-    #[test]
-    fn box_filter_is_a_reflect_padded_mean() {
-        let dev = Device::Cpu;
-        let v: Vec<f64> = (0..20).map(|i| (i * i % 7) as f64).collect();
-        let x = Tensor::from_vec(v.clone(), (1, 1, 4, 5), &dev).unwrap();
-        let b = box3(&x)
-            .unwrap()
-            .flatten_all()
-            .unwrap()
-            .to_vec1::<f64>()
-            .unwrap();
-        let refl = |i: isize, n: isize| {
-            if i < 0 {
-                -i
-            } else if i >= n {
-                2 * n - 2 - i
-            } else {
-                i
-            }
-        };
-        for y in 0..4isize {
-            for xx in 0..5isize {
-                let mut s = 0.0;
-                for dy in -1..=1 {
-                    for dx in -1..=1 {
-                        s += v[(refl(y + dy, 4) * 5 + refl(xx + dx, 5)) as usize];
-                    }
-                }
-                assert!((b[(y * 5 + xx) as usize] - s / 9.0).abs() < 1e-12);
-            }
-        }
     }
 }

@@ -1,0 +1,370 @@
+//! SSIM dissimilarity (1 - SSIM) / 2, clamped to [0, 1], per pixel and channel over reflect-padded
+//! 3x3 windows (Monodepth2's SSIM, the paper's RGB term): a fused op (window statistics, the
+//! index and its backward in one pass each) and the plain candle composition it is tested against.
+//!
+//! Backward: with per-window means mx, my and second moments Exx, Eyy, Exy,
+//! S = A B / (C D), A = 2 mx my + c1, B = 2 (Exy - mx my) + c2, C = mx^2 + my^2 + c1,
+//! D = Exx - mx^2 + Eyy - my^2 + c2; each window's gradient with respect to its five statistics is
+//! scattered back to the pixels it averaged (the adjoint of the reflect-padded box).
+
+use super::eltwise::{fast_ok, input, is_f64, Real};
+use candle_core::{CpuStorage, CustomOp2, CustomOp3, Layout, Result, Shape, Tensor};
+use rayon::prelude::*;
+
+const C1: f64 = 0.01 * 0.01;
+const C2: f64 = 0.03 * 0.03;
+
+/// Reflect-padded 3x3 box mean of (B, C, H, W), plain candle.
+fn box3(x: &Tensor) -> Result<Tensor> {
+    let (_, _, h, w) = x.dims4()?;
+    let x = Tensor::cat(&[x.narrow(2, 1, 1)?, x.clone(), x.narrow(2, h - 2, 1)?], 2)?;
+    let rows = ((x.narrow(2, 0, h)? + x.narrow(2, 1, h)?)? + x.narrow(2, 2, h)?)?;
+    let x = Tensor::cat(
+        &[
+            rows.narrow(3, 1, 1)?,
+            rows.clone(),
+            rows.narrow(3, w - 2, 1)?,
+        ],
+        3,
+    )?;
+    let s = ((x.narrow(3, 0, w)? + x.narrow(3, 1, w)?)? + x.narrow(3, 2, w)?)?;
+    s.affine(1.0 / 9.0, 0.0)
+}
+
+/// The plain candle composition (what `ssim_dissimilarity` runs with the switch off).
+pub fn ssim_dissimilarity_plain(x: &Tensor, y: &Tensor) -> Result<Tensor> {
+    let (mx, my) = (box3(x)?, box3(y)?);
+    let (mx2, my2, mxy) = (mx.sqr()?, my.sqr()?, (&mx * &my)?);
+    let sx = (box3(&x.sqr()?)? - &mx2)?;
+    let sy = (box3(&y.sqr()?)? - &my2)?;
+    let sxy = (box3(&(x * y)?)? - &mxy)?;
+    let num = (mxy.affine(2.0, C1)? * sxy.affine(2.0, C2)?)?;
+    let den = ((mx2 + my2)?.affine(1.0, C1)? * (sx + sy)?.affine(1.0, C2)?)?;
+    (num / den)?.affine(-0.5, 0.5)?.clamp(0.0, 1.0)
+}
+
+/// The fast op regardless of the switch; plain candle where it does not apply (other dtypes or
+/// devices, maps under 2x2, shape mismatches, which then read as candle's own errors).
+pub fn ssim_dissimilarity_fast(x: &Tensor, y: &Tensor) -> Result<Tensor> {
+    let ok = fast_ok(&[x, y])
+        && x.dims() == y.dims()
+        && matches!(x.dims4(), Ok((_, _, h, w)) if h >= 2 && w >= 2);
+    if !ok {
+        return ssim_dissimilarity_plain(x, y);
+    }
+    x.contiguous()?.apply_op2(&y.contiguous()?, Ssim)
+}
+
+#[inline]
+fn reflect(i: isize, n: usize) -> usize {
+    if i < 0 {
+        (-i) as usize
+    } else if i as usize >= n {
+        2 * n - 2 - i as usize
+    } else {
+        i as usize
+    }
+}
+
+/// Window statistics (mx, my, Exx, Eyy, Exy) at pixel (r, c) of one plane.
+#[inline]
+fn stats<T: Real>(x: &[T], y: &[T], h: usize, w: usize, r: usize, c: usize) -> [f64; 5] {
+    let mut s = [0f64; 5];
+    for dr in -1..=1isize {
+        let rr = reflect(r as isize + dr, h) * w;
+        for dc in -1..=1isize {
+            let k = rr + reflect(c as isize + dc, w);
+            let (a, b) = (x[k].to_f64(), y[k].to_f64());
+            s[0] += a;
+            s[1] += b;
+            s[2] += a * a;
+            s[3] += b * b;
+            s[4] += a * b;
+        }
+    }
+    s.map(|v| v / 9.0)
+}
+
+/// (A, B, C, D) of the index from the window statistics.
+#[inline]
+fn terms(s: [f64; 5]) -> (f64, f64, f64, f64) {
+    let [mx, my, exx, eyy, exy] = s;
+    (
+        2.0 * mx * my + C1,
+        2.0 * (exy - mx * my) + C2,
+        mx * mx + my * my + C1,
+        exx - mx * mx + eyy - my * my + C2,
+    )
+}
+
+fn forward<T: Real>(x: &[T], y: &[T], h: usize, w: usize) -> Vec<T> {
+    let n = h * w;
+    let mut out = vec![T::ZERO; x.len()];
+    out.par_chunks_mut(n).enumerate().for_each(|(pl, o)| {
+        let (xp, yp) = (&x[pl * n..][..n], &y[pl * n..][..n]);
+        for r in 0..h {
+            for c in 0..w {
+                let (a, b, cc, d) = terms(stats(xp, yp, h, w, r, c));
+                o[r * w + c] = T::from_f64((0.5 - 0.5 * a * b / (cc * d)).clamp(0.0, 1.0));
+            }
+        }
+    });
+    out
+}
+
+/// Gradients (dx, dy) packed one after the other.
+fn backward<T: Real>(x: &[T], y: &[T], g: &[T], h: usize, w: usize) -> Vec<T> {
+    let n = h * w;
+    let planes = x.len() / n;
+    let mut out = vec![T::ZERO; 2 * x.len()];
+    let (dx, dy) = out.split_at_mut(x.len());
+    dx.par_chunks_mut(n)
+        .zip(dy.par_chunks_mut(n))
+        .enumerate()
+        .for_each(|(pl, (dxp, dyp))| {
+            debug_assert!(pl < planes);
+            let (xp, yp, gp) = (&x[pl * n..][..n], &y[pl * n..][..n], &g[pl * n..][..n]);
+            // Accumulated window gradients with respect to mx, my, Exx (= Eyy's), Exy.
+            let mut acc = vec![[0f64; 4]; n];
+            for r in 0..h {
+                for c in 0..w {
+                    let s = stats(xp, yp, h, w, r, c);
+                    let (a, b, cc, d) = terms(s);
+                    let idx = a * b / (cc * d);
+                    let out = 0.5 - 0.5 * idx;
+                    if !(out > 0.0 && out < 1.0) {
+                        continue; // clamped: no gradient
+                    }
+                    let up = -0.5 * gp[r * w + c].to_f64();
+                    let (mx, my) = (s[0], s[1]);
+                    let (da, db, dc, dd) = (b / (cc * d), a / (cc * d), -idx / cc, -idx / d);
+                    let gmx = up * (2.0 * my * (da - db) + 2.0 * mx * (dc - dd));
+                    let gmy = up * (2.0 * mx * (da - db) + 2.0 * my * (dc - dd));
+                    let (gd, gxy) = (up * dd, up * 2.0 * db);
+                    for dr in -1..=1isize {
+                        let rr = reflect(r as isize + dr, h) * w;
+                        for dcol in -1..=1isize {
+                            let k = rr + reflect(c as isize + dcol, w);
+                            let e = &mut acc[k];
+                            e[0] += gmx;
+                            e[1] += gmy;
+                            e[2] += gd;
+                            e[3] += gxy;
+                        }
+                    }
+                }
+            }
+            for k in 0..n {
+                let (a, b) = (xp[k].to_f64(), yp[k].to_f64());
+                let e = acc[k];
+                dxp[k] = T::from_f64((e[0] + 2.0 * a * e[2] + b * e[3]) / 9.0);
+                dyp[k] = T::from_f64((e[1] + 2.0 * b * e[2] + a * e[3]) / 9.0);
+            }
+        });
+    out
+}
+
+struct Ssim;
+/// (x, y, dOut) -> [dx; dy]; no backward of its own.
+struct SsimGrad;
+
+impl CustomOp2 for Ssim {
+    fn name(&self) -> &'static str {
+        "fast-ssim"
+    }
+    fn cpu_fwd(
+        &self,
+        s1: &CpuStorage,
+        l1: &Layout,
+        s2: &CpuStorage,
+        l2: &Layout,
+    ) -> Result<(CpuStorage, Shape)> {
+        let (_, _, h, w) = l1.shape().dims4()?;
+        let name = self.name();
+        let out = if is_f64(name, s1)? {
+            f64::storage(forward::<f64>(
+                input(name, s1, l1)?,
+                input(name, s2, l2)?,
+                h,
+                w,
+            ))
+        } else {
+            f32::storage(forward::<f32>(
+                input(name, s1, l1)?,
+                input(name, s2, l2)?,
+                h,
+                w,
+            ))
+        };
+        Ok((out, l1.shape().clone()))
+    }
+    fn bwd(
+        &self,
+        x: &Tensor,
+        y: &Tensor,
+        _res: &Tensor,
+        g: &Tensor,
+    ) -> Result<(Option<Tensor>, Option<Tensor>)> {
+        let packed = x.apply_op3_no_bwd(y, &g.contiguous()?, &SsimGrad)?;
+        let dx = packed.get(0)?;
+        let dy = if y.track_op() {
+            Some(packed.get(1)?)
+        } else {
+            None
+        };
+        Ok((Some(dx), dy))
+    }
+}
+
+impl CustomOp3 for SsimGrad {
+    fn name(&self) -> &'static str {
+        "fast-ssim-grad"
+    }
+    fn cpu_fwd(
+        &self,
+        s1: &CpuStorage,
+        l1: &Layout,
+        s2: &CpuStorage,
+        l2: &Layout,
+        s3: &CpuStorage,
+        l3: &Layout,
+    ) -> Result<(CpuStorage, Shape)> {
+        let dims = l1.shape().dims4()?;
+        let (_, _, h, w) = dims;
+        let name = self.name();
+        let out = if is_f64(name, s1)? {
+            f64::storage(backward::<f64>(
+                input(name, s1, l1)?,
+                input(name, s2, l2)?,
+                input(name, s3, l3)?,
+                h,
+                w,
+            ))
+        } else {
+            f32::storage(backward::<f32>(
+                input(name, s1, l1)?,
+                input(name, s2, l2)?,
+                input(name, s3, l3)?,
+                h,
+                w,
+            ))
+        };
+        let (b, c, _, _) = dims;
+        Ok((out, Shape::from((2, b, c, h, w))))
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use crate::ops::test_util::{det, rel_err};
+    use candle_core::{DType, Var};
+
+    /// Smooth-ish random images whose SSIM stays away from the clamp, odd shapes.
+    fn pair(dims: &[usize], dtype: DType) -> Result<(Tensor, Tensor)> {
+        let x = (det(dims, 11, dtype)?.affine(0.3, 0.5))?;
+        let y = ((&x * 0.7)? + det(dims, 12, dtype)?.affine(0.1, 0.1)?)?;
+        Ok((x, y))
+    }
+
+    #[test]
+    fn fast_matches_plain_forward_and_gradients() -> Result<()> {
+        for dims in [[1usize, 1, 2, 2], [2, 3, 5, 7], [1, 3, 9, 4]] {
+            let (x, y) = pair(&dims, DType::F64)?;
+            let (xv, yv) = (Var::from_tensor(&x)?, Var::from_tensor(&y)?);
+            let r = det(&dims, 13, DType::F64)?;
+            let run = |f: fn(&Tensor, &Tensor) -> Result<Tensor>| -> Result<[Tensor; 3]> {
+                let d = f(xv.as_tensor(), yv.as_tensor())?;
+                let g = (&d * &r)?.sum_all()?.backward()?;
+                Ok([
+                    d,
+                    g.get(xv.as_tensor()).unwrap().clone(),
+                    g.get(yv.as_tensor()).unwrap().clone(),
+                ])
+            };
+            let (fast, plain) = (
+                run(ssim_dissimilarity_fast)?,
+                run(ssim_dissimilarity_plain)?,
+            );
+            for (i, (f, p)) in fast.iter().zip(&plain).enumerate() {
+                let e = rel_err(f, p)?;
+                assert!(e < 1e-10, "{dims:?} output {i}: relative error {e}");
+            }
+            // f32 agrees with f64 closely.
+            let d32 = ssim_dissimilarity_fast(&x.to_dtype(DType::F32)?, &y.to_dtype(DType::F32)?)?;
+            let e = rel_err(&d32.to_dtype(DType::F64)?, &fast[0])?;
+            assert!(e < 1e-5, "{dims:?} f32: relative error {e}");
+        }
+        Ok(())
+    }
+
+    #[test]
+    fn gradient_matches_finite_differences() -> Result<()> {
+        let dims = [1usize, 2, 4, 5];
+        let (x, y) = pair(&dims, DType::F64)?;
+        let r = det(&dims, 14, DType::F64)?;
+        let loss = |x: &Tensor| -> Result<f64> {
+            (ssim_dissimilarity_fast(x, &y)? * &r)?
+                .sum_all()?
+                .to_scalar::<f64>()
+        };
+        let xv = Var::from_tensor(&x)?;
+        let g = (ssim_dissimilarity_fast(xv.as_tensor(), &y)? * &r)?
+            .sum_all()?
+            .backward()?;
+        let analytic = g
+            .get(xv.as_tensor())
+            .unwrap()
+            .flatten_all()?
+            .to_vec1::<f64>()?;
+        let base = x.flatten_all()?.to_vec1::<f64>()?;
+        let eps = 1e-6;
+        for (k, a) in analytic.iter().enumerate() {
+            let (mut p, mut m) = (base.clone(), base.clone());
+            p[k] += eps;
+            m[k] -= eps;
+            let t = |v: Vec<f64>| Tensor::from_vec(v, &dims, x.device());
+            let fd = (loss(&t(p)?)? - loss(&t(m)?)?) / (2.0 * eps);
+            assert!(
+                (fd - a).abs() < 1e-6 * (1.0 + fd.abs()),
+                "entry {k}: {a} vs {fd}"
+            );
+        }
+        // The target is data here: it gets no gradient.
+        assert!(g.get(&y).is_none());
+        Ok(())
+    }
+
+    #[test]
+    fn box_filter_is_a_reflect_padded_mean() {
+        let dev = candle_core::Device::Cpu;
+        let v: Vec<f64> = (0..20).map(|i| (i * i % 7) as f64).collect();
+        let x = Tensor::from_vec(v.clone(), (1, 1, 4, 5), &dev).unwrap();
+        let b = box3(&x)
+            .unwrap()
+            .flatten_all()
+            .unwrap()
+            .to_vec1::<f64>()
+            .unwrap();
+        let refl = |i: isize, n: isize| {
+            if i < 0 {
+                -i
+            } else if i >= n {
+                2 * n - 2 - i
+            } else {
+                i
+            }
+        };
+        for y in 0..4isize {
+            for xx in 0..5isize {
+                let mut s = 0.0;
+                for dy in -1..=1 {
+                    for dx in -1..=1 {
+                        s += v[(refl(y + dy, 4) * 5 + refl(xx + dx, 5)) as usize];
+                    }
+                }
+                assert!((b[(y * 5 + xx) as usize] - s / 9.0).abs() < 1e-12);
+            }
+        }
+    }
+}
