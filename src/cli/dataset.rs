@@ -2,6 +2,8 @@
 //! Fig. 2), checked against CP-Net's bin ranges (REFERENCE section 8). Reads true poses: a report.
 
 use crate::dataset::stats::{dataset_motions, StepMotion};
+use crate::vo::config::VoConfig;
+use crate::vo::net::BinSet;
 use anyhow::{Context, Result};
 use clap::{Parser, Subcommand};
 use image::{Rgb, RgbImage};
@@ -23,22 +25,32 @@ enum Cmd {
         data: PathBuf,
         #[arg(long, default_value = "out/dataset-stats")]
         out: PathBuf,
+        /// A VO config whose bins to check against (default: REFERENCE section 8's bins).
+        #[arg(long)]
+        config: Option<PathBuf>,
     },
 }
 
-/// CP-Net's bin ranges (REFERENCE section 8): lateral x, forward z (habitat forward is -z), yaw.
-const RANGES: [(&str, f32, f32); 3] = [
-    ("x_m", -0.25, 0.25),
-    ("z_m", -0.40, 0.05),
-    ("yaw_rad", -0.40, 0.40),
-];
+/// The bin ranges checked against: lateral x, forward z (habitat forward is -z), yaw.
+fn ranges(bins: &BinSet) -> [(&'static str, f32, f32); 3] {
+    [
+        ("x_m", bins.lateral.lo, bins.lateral.hi),
+        ("z_m", bins.forward.lo, bins.forward.hi),
+        ("yaw_rad", bins.yaw.lo, bins.yaw.hi),
+    ]
+}
 
 fn component(m: &StepMotion, c: usize) -> f32 {
     [m.x_m, m.z_m, m.yaw_rad][c]
 }
 
 pub fn run(a: Args) -> Result<()> {
-    let Cmd::Stats { data, out } = a.cmd;
+    let Cmd::Stats { data, out, config } = a.cmd;
+    let bins = match &config {
+        Some(p) => VoConfig::load(p)?.model.bins,
+        None => BinSet::default(),
+    };
+    let ranges = ranges(&bins);
     let motions = dataset_motions(&data)?;
     std::fs::create_dir_all(&out).with_context(|| format!("creating {}", out.display()))?;
     let actions = [Action::MoveForward, Action::TurnLeft, Action::TurnRight];
@@ -48,7 +60,7 @@ pub fn run(a: Args) -> Result<()> {
     for (row, act) in actions.iter().enumerate() {
         let ms: Vec<&StepMotion> = motions.iter().filter(|m| m.action == *act).collect();
         let mut line = format!("{act:?}: {} steps", ms.len());
-        for (col, (name, lo, hi)) in RANGES.iter().enumerate() {
+        for (col, (name, lo, hi)) in ranges.iter().enumerate() {
             let v: Vec<f32> = ms.iter().map(|m| component(m, col)).collect();
             let n = v.len().max(1) as f32;
             let mean = v.iter().sum::<f32>() / n;
