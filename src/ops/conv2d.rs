@@ -164,9 +164,9 @@ pub(crate) fn forward<T: Elem>(g: &Geom, x: &[T], w: &[T]) -> Vec<T> {
     let (k, p) = (g.k(), g.p());
     let mut y = vec![T::ZERO; g.n * g.o * p];
     let batched = split_over_batch(g.n);
-    let one = |(img, y_img): (usize, &mut [T])| {
-        let mut col = vec![T::ZERO; k * p];
-        im2col(g, &x[img * g.c * g.h * g.w..][..g.c * g.h * g.w], &mut col);
+    // One unfolding buffer per worker, reused across its images (im2col writes every entry).
+    let one = |col: &mut Vec<T>, (img, y_img): (usize, &mut [T])| {
+        im2col(g, &x[img * g.c * g.h * g.w..][..g.c * g.h * g.w], col);
         matmul(
             (g.o, p, k),
             y_img,
@@ -179,10 +179,16 @@ pub(crate) fn forward<T: Elem>(g: &Geom, x: &[T], w: &[T]) -> Vec<T> {
             inner_par(batched),
         );
     };
+    let buffer = || vec![T::ZERO; k * p];
     if batched {
-        y.par_chunks_mut(g.o * p).enumerate().for_each(one);
+        y.par_chunks_mut(g.o * p)
+            .enumerate()
+            .for_each_init(buffer, one);
     } else {
-        y.chunks_mut(g.o * p).enumerate().for_each(one);
+        let mut col = buffer();
+        y.chunks_mut(g.o * p)
+            .enumerate()
+            .for_each(|item| one(&mut col, item));
     }
     y
 }
@@ -195,12 +201,12 @@ pub(crate) fn grad_input<T: Elem>(g: &Geom, dy: &[T], w: &[T]) -> Vec<T> {
     let (k, p, img_len) = (g.k(), g.p(), g.c * g.h * g.w);
     let mut dx = vec![T::ZERO; g.n * img_len];
     let batched = split_over_batch(g.n);
-    let one = |(img, dx_img): (usize, &mut [T])| {
-        let mut dcol = vec![T::ZERO; k * p];
+    // One buffer per worker, reused: the gemm below overwrites it (no accumulation).
+    let one = |dcol: &mut Vec<T>, (img, dx_img): (usize, &mut [T])| {
         // W is [o][k] row-major, so W^T is the same buffer with row stride 1, column stride k.
         matmul(
             (k, p, g.o),
-            &mut dcol,
+            dcol,
             (p, 1),
             false,
             w,
@@ -209,12 +215,18 @@ pub(crate) fn grad_input<T: Elem>(g: &Geom, dy: &[T], w: &[T]) -> Vec<T> {
             (p, 1),
             inner_par(batched),
         );
-        col2im(g, &dcol, dx_img);
+        col2im(g, dcol, dx_img);
     };
+    let buffer = || vec![T::ZERO; k * p];
     if batched {
-        dx.par_chunks_mut(img_len).enumerate().for_each(one);
+        dx.par_chunks_mut(img_len)
+            .enumerate()
+            .for_each_init(buffer, one);
     } else {
-        dx.chunks_mut(img_len).enumerate().for_each(one);
+        let mut dcol = buffer();
+        dx.chunks_mut(img_len)
+            .enumerate()
+            .for_each(|item| one(&mut dcol, item));
     }
     dx
 }
