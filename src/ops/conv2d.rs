@@ -17,13 +17,15 @@ pub enum ConvStrategy {
     /// The whole batch unfolded into one [k][n*p] matrix and one gemm spread over the threads:
     /// best for the late layers' small maps, where per-image products are tiny and badly shaped.
     Batched,
-    /// Per image for maps of at least `AUTO_MIN_PIXELS` output pixels, batched below.
+    /// Per image for maps of at least `AUTO_MIN_PIXELS` output pixels when there are at least
+    /// as many images as threads; batched otherwise (small maps, or a batch too small to spread).
     Auto,
 }
 
 /// Output pixels per image from which `Auto` goes per image. From the per-shape table of
-/// `cargo xtask bench train-step --detail --conv per-image|batched` (BENCHMARKS.md): batched wins
-/// only on the 2x2 maps (the 3x3 256->256 convs: 21 -> 45 GFLOP/s); at 4x4 and above, per-image
+/// `cargo xtask bench train-step --detail --conv per-image|batched` (BENCHMARKS.md): of ResNet18's
+/// maps, batched wins only on the 2x2 ones (the 3x3 256->256 convs: 21 -> 45 GFLOP/s), so maps
+/// under 16 pixels go batched; at 4x4 and above, per-image
 /// products keep their unfolding in cache and win (the 7x7 stem: 46 against 19 GFLOP/s).
 pub const AUTO_MIN_PIXELS: usize = 16;
 

@@ -93,8 +93,8 @@ impl Optimizer {
         Ok(())
     }
 
-    /// The update of parameter `i` in one pass over plain f32 slices (the same arithmetic as
-    /// the tensor path, in f64 per element for the bias corrections).
+    /// The update of parameter `i` in one pass over plain f32 slices: the tensor path's rule,
+    /// f32 per element, with the bias corrections computed once per step in f64.
     fn fused_step_f32(&mut self, i: usize, g: &Tensor, lr: f64) -> Result<()> {
         let p = &self.params[i].1;
         let shape = p.shape().clone();

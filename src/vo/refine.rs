@@ -296,7 +296,8 @@ pub fn half_cues(c: &[f32], w: usize, h: usize) -> (Vec<f32>, usize, usize) {
     (out, w2, h2)
 }
 
-/// Cue pyramids of a pair, finest first: `levels` levels at most, none coarser than 16 px.
+/// Cue pyramids of a pair, finest first: `levels` levels at most; a level under 16 px on a side
+/// is not halved further (64x64 frames, 3 levels: 64, 32, 16).
 type Pyramid = Vec<(Vec<f32>, Vec<f32>, usize, usize)>;
 
 fn pyramid(a: &[f32], b: &[f32], w: usize, h: usize, levels: usize) -> Pyramid {
@@ -383,8 +384,8 @@ pub fn action_space_starts(forward_step_m: f32, turn_step_rad: f32) -> Vec<[f32;
 
 /// Multi-hypothesis refinement: the network's estimate `init` refined coarse to fine as in
 /// [`refine_pose_pyramid`], and every pose of `starts` refined at the coarsest level; the best
-/// coarse hypothesis, when it beats the network's there, is refined down too, and the finer of
-/// the two final poses wins at full resolution. Every decision is on the robust photometric cost
+/// coarse hypothesis, when it beats the network's there, is refined down too, and of the two final
+/// poses the one with the lower robust cost at full resolution wins. Every decision is on the robust photometric cost
 /// alone (no labels).
 #[allow(clippy::too_many_arguments)]
 pub fn refine_pose_multistart(
