@@ -49,6 +49,31 @@ pub struct StepStats {
 }
 
 /// The loss of one batch (before backward).
+/// Two-hot targets (rows, bins): each value split linearly between its two neighbouring bin
+/// centres (values outside the range go to the end bin).
+fn two_hot(
+    bins: &super::net::Bins,
+    values: impl Iterator<Item = f32>,
+    dtype: DType,
+    dev: &Device,
+) -> Result<Tensor> {
+    let n = bins.n.max(2);
+    let step = (bins.hi - bins.lo) / (n - 1) as f32;
+    let mut v = Vec::new();
+    let mut rows = 0;
+    for x in values {
+        let pos = ((x - bins.lo) / step).clamp(0.0, (n - 1) as f32);
+        let i = (pos.floor() as usize).min(n - 2);
+        let f = pos - i as f32;
+        let mut row = vec![0f32; n];
+        row[i] = 1.0 - f;
+        row[i + 1] = f;
+        v.extend(row);
+        rows += 1;
+    }
+    Ok(Tensor::from_vec(v, (rows, n), dev)?.to_dtype(dtype)?)
+}
+
 pub fn step_loss(
     net: &CpNet,
     batch: &Batch,
@@ -120,8 +145,34 @@ pub fn step_loss(
             )?;
             let l1 = |p: &Tensor, t: &Tensor| (p - t)?.abs()?.mean_all();
             let m = &out.motion;
-            let loss =
+            let l1_sum =
                 ((l1(&m.dx, &truth.dx)? + l1(&m.dz, &truth.dz)?)? + l1(&m.dyaw, &truth.dyaw)?)?;
+            // CP-Net's heads are trained as classifiers over their bins: cross-entropy against a
+            // two-hot target (the true value split between its two neighbouring bins), plus the
+            // L1 of the expectation. L1 alone collapses: it first pulls every expectation to the
+            // median motion, the softmax saturates on one bin there, and its gradient
+            // p_i (v_i - E) vanishes before the heads learn to tell the actions apart.
+            let loss = match &out.logits {
+                None => l1_sum,
+                Some(logits) => {
+                    let rows = [a.as_slice(), c.as_slice()].concat();
+                    let bins = &net.cfg.bins;
+                    let mut ce = l1_sum;
+                    for (comp, (bin, lg)) in [&bins.lateral, &bins.forward, &bins.yaw]
+                        .into_iter()
+                        .zip(logits)
+                        .enumerate()
+                    {
+                        let target = two_hot(bin, rows.iter().map(|r| r[comp]), lg.dtype(), dev)?;
+                        let shifted = lg.broadcast_sub(&lg.max_keepdim(1)?.detach())?;
+                        let log_p =
+                            shifted.broadcast_sub(&shifted.exp()?.sum_keepdim(1)?.log()?)?;
+                        let term = (target * log_p)?.sum(1)?.mean_all()?.neg()?;
+                        ce = (ce + term)?;
+                    }
+                    ce
+                }
+            };
             let stats = StepStats {
                 loss: loss.to_dtype(DType::F32)?.to_scalar::<f32>()?,
                 valid_fraction: 1.0,
@@ -507,4 +558,32 @@ fn checkpoint(
     let pts: Vec<(f32, f32)> = rows.iter().map(|r| (r.step as f32, r.loss)).collect();
     crate::viz::plot_curve(&pts, 800, 400, &out.join("loss.png")).ok();
     Ok(())
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use crate::vo::net::Bins;
+
+    /// A two-hot target sums to one and its expectation over the bin centres is the value
+    /// itself inside the range (clamped to the end bins outside it).
+    #[test]
+    fn two_hot_targets_reproduce_their_value() {
+        let bins = Bins {
+            lo: -0.4,
+            hi: 0.05,
+            n: 51,
+        };
+        let vals = [-0.4f32, -0.2513, -0.0001, 0.0, 0.05, 0.3, -1.0];
+        let t = two_hot(&bins, vals.iter().copied(), DType::F32, &Device::Cpu).unwrap();
+        let rows = t.to_vec2::<f32>().unwrap();
+        let centres = bins.values();
+        for (v, row) in vals.iter().zip(&rows) {
+            assert!((row.iter().sum::<f32>() - 1.0).abs() < 1e-6);
+            assert!(row.iter().filter(|&&w| w > 0.0).count() <= 2);
+            let e: f32 = row.iter().zip(&centres).map(|(w, c)| w * c).sum();
+            let want = v.clamp(bins.lo, bins.hi);
+            assert!((e - want).abs() < 1e-5, "{v}: expectation {e}, want {want}");
+        }
+    }
 }
