@@ -176,7 +176,7 @@ pub(crate) fn forward<T: Elem>(g: &Geom, x: &[T], w: &[T]) -> Vec<T> {
             false,
             w,
             (k, 1),
-            &col,
+            col,
             (p, 1),
             inner_par(batched),
         );
