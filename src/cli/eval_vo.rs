@@ -141,9 +141,11 @@ pub fn run(a: Args) -> Result<()> {
     std::fs::write(&p, serde_json::to_string_pretty(&json)?)
         .with_context(|| format!("writing {}", p.display()))?;
     println!(
-        "eval-vo: TUM trajectories in {}, picture {}",
+        "eval-vo: TUM trajectories in {}, picture {}, per-step errors {}, per-trajectory drift {}",
         a.out.join("tum").display(),
-        a.out.join("trajectories.png").display()
+        a.out.join("trajectories.png").display(),
+        a.out.join("steps.csv").display(),
+        a.out.join("trajectories.csv").display()
     );
     Ok(())
 }

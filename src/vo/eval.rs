@@ -298,6 +298,7 @@ pub fn evaluate(
     let (mut ates, mut ates_al) = (Vec::new(), Vec::new());
     let (mut rt, mut rr, mut rn) = (0f64, 0f64, 0usize);
     let mut plotted = Vec::new();
+    let mut per_traj = String::from("trajectory,steps,path_m,ate_m,ate_aligned_m\n");
     for (ti, r) in trajs.iter().enumerate() {
         let steps = r.len() - 1;
         let true_path: Vec<Pose2> = (r.start..r.end).map(|f| pose2(&poses[f])).collect();
@@ -305,6 +306,16 @@ pub fn evaluate(
         k += steps;
         ates.push(ate(&true_path, &est_path));
         ates_al.push(ate_aligned(&true_path, &est_path));
+        let path_m: f32 = true_path
+            .windows(2)
+            .map(|w| (w[1].x - w[0].x).hypot(w[1].z - w[0].z))
+            .sum();
+        per_traj += &format!(
+            "{},{steps},{path_m:.3},{:.4},{:.4}\n",
+            data.frames[r.start].trajectory,
+            ates[ates.len() - 1],
+            ates_al[ates_al.len() - 1]
+        );
         if let Some(e) = rpe(&true_path, &est_path, 1) {
             rt += (e.translation_rms_m as f64).powi(2) * e.count as f64;
             rr += (e.rotation_rms_rad as f64).powi(2) * e.count as f64;
@@ -333,6 +344,7 @@ pub fn evaluate(
         }
     }
     if let Some(dir) = &opts.out {
+        std::fs::write(dir.join("trajectories.csv"), &per_traj)?;
         // Each trajectory is drawn around its own start so the picture compares shapes.
         let centred: Vec<(Vec<Pose2>, Vec<Pose2>)> = plotted
             .iter()
