@@ -111,9 +111,12 @@ pub fn run(a: Args) -> Result<()> {
     let lines = report.lines();
     println!(
         "vo estimate: {} {}, {} {} steps",
-        match cfg.model.head {
-            crate::vo::net::HeadKind::CpNet => "CP-Net",
-            crate::vo::net::HeadKind::Regression => "regression-head net (baseline)",
+        match (cfg.model.head, cfg.train.supervision) {
+            (_, crate::vo::config::Supervision::SupervisedBaseline) => {
+                "SUPERVISED BASELINE (trained with true poses)"
+            }
+            (crate::vo::net::HeadKind::CpNet, _) => "CP-Net",
+            (crate::vo::net::HeadKind::Regression, _) => "regression-head net (baseline)",
         },
         if a.refine > 0 {
             format!("+ {} test-time refinement iterations (no labels)", a.refine)
