@@ -384,9 +384,9 @@ pub fn action_space_starts(forward_step_m: f32, turn_step_rad: f32) -> Vec<[f32;
 
 /// Multi-hypothesis refinement: the network's estimate `init` refined coarse to fine as in
 /// [`refine_pose_pyramid`], and every pose of `starts` refined at the coarsest level; the best
-/// coarse hypothesis, when it beats the network's there, is refined down too, and of the two final
-/// poses the one with the lower robust cost at full resolution wins. Every decision is on the robust photometric cost
-/// alone (no labels).
+/// coarse hypothesis, when it beats the network's there, is refined down too, and of the two
+/// final poses the one with the lower robust cost at full resolution wins. Every decision is on
+/// the robust photometric cost alone (no labels).
 #[allow(clippy::too_many_arguments)]
 pub fn refine_pose_multistart(
     a: &[f32],
