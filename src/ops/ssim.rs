@@ -181,20 +181,24 @@ impl CustomOp2 for Ssim {
     ) -> Result<(CpuStorage, Shape)> {
         let (_, _, h, w) = l1.shape().dims4()?;
         let name = self.name();
+        fn run<T: Real>(
+            n: &str,
+            s: [(&CpuStorage, &Layout); 2],
+            h: usize,
+            w: usize,
+        ) -> Result<CpuStorage> {
+            Ok(T::storage(forward::<T>(
+                input(n, s[0].0, s[0].1)?,
+                input(n, s[1].0, s[1].1)?,
+                h,
+                w,
+            )))
+        }
+        let args = [(s1, l1), (s2, l2)];
         let out = if is_f64(name, s1)? {
-            f64::storage(forward::<f64>(
-                input(name, s1, l1)?,
-                input(name, s2, l2)?,
-                h,
-                w,
-            ))
+            run::<f64>(name, args, h, w)?
         } else {
-            f32::storage(forward::<f32>(
-                input(name, s1, l1)?,
-                input(name, s2, l2)?,
-                h,
-                w,
-            ))
+            run::<f32>(name, args, h, w)?
         };
         Ok((out, l1.shape().clone()))
     }
@@ -232,22 +236,20 @@ impl CustomOp3 for SsimGrad {
         let dims = l1.shape().dims4()?;
         let (_, _, h, w) = dims;
         let name = self.name();
+        fn run<T: Real>(
+            n: &str,
+            s: [(&CpuStorage, &Layout); 3],
+            h: usize,
+            w: usize,
+        ) -> Result<CpuStorage> {
+            let [x, y, g] = s.map(|(st, l)| input::<T>(n, st, l));
+            Ok(T::storage(backward::<T>(x?, y?, g?, h, w)))
+        }
+        let args = [(s1, l1), (s2, l2), (s3, l3)];
         let out = if is_f64(name, s1)? {
-            f64::storage(backward::<f64>(
-                input(name, s1, l1)?,
-                input(name, s2, l2)?,
-                input(name, s3, l3)?,
-                h,
-                w,
-            ))
+            run::<f64>(name, args, h, w)?
         } else {
-            f32::storage(backward::<f32>(
-                input(name, s1, l1)?,
-                input(name, s2, l2)?,
-                input(name, s3, l3)?,
-                h,
-                w,
-            ))
+            run::<f32>(name, args, h, w)?
         };
         let (b, c, _, _) = dims;
         Ok((out, Shape::from((2, b, c, h, w))))

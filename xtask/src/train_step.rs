@@ -136,6 +136,17 @@ pub fn bench(
     op_table(&calls, seconds.min(3.0), detail)
 }
 
+/// Adds one timed call to its row (key, calls, seconds, flops), creating the row on first use.
+fn tally<K: PartialEq>(rows: &mut Vec<(K, usize, f64, f64)>, key: K, t: f64, flops: f64) {
+    if let Some(r) = rows.iter_mut().find(|r| r.0 == key) {
+        r.1 += 1;
+        r.2 += t;
+        r.3 += flops;
+    } else {
+        rows.push((key, 1, t, flops));
+    }
+}
+
 /// Replays each recorded op alone (forward + backward through a random projection), per kind.
 fn op_table(calls: &[OpCall], seconds: f64, detail: bool) -> Result<()> {
     let dev = Device::Cpu;
@@ -156,15 +167,7 @@ fn op_table(calls: &[OpCall], seconds: f64, detail: bool) -> Result<()> {
         |d: &[usize]| -> Result<Var> { Ok(Var::from_tensor(&Tensor::randn(0f32, 1.0, d, &dev)?)?) };
     let mut rows: Vec<(&str, usize, f64, f64)> = Vec::new();
     let mut shapes: Vec<(String, usize, f64, f64)> = Vec::new();
-    let mut add = |kind: &'static str, t: f64, flops: f64| {
-        if let Some(r) = rows.iter_mut().find(|r| r.0 == kind) {
-            r.1 += 1;
-            r.2 += t;
-            r.3 += flops;
-        } else {
-            rows.push((kind, 1, t, flops));
-        }
-    };
+    let mut add = |kind: &'static str, t: f64, flops: f64| tally(&mut rows, kind, t, flops);
     for c in calls {
         match c {
             OpCall::Conv2d { x, w, stride, pad } => {
@@ -185,13 +188,7 @@ fn op_table(calls: &[OpCall], seconds: f64, detail: bool) -> Result<()> {
                     "{}x{}x{}x{} * {}x{}x{}x{} /{s} p{p}",
                     x[0], x[1], x[2], x[3], w[0], w[1], w[2], w[3]
                 );
-                if let Some(r) = shapes.iter_mut().find(|r| r.0 == key) {
-                    r.1 += 1;
-                    r.2 += t;
-                    r.3 += flops;
-                } else {
-                    shapes.push((key, 1, t, flops));
-                }
+                tally(&mut shapes, key, t, flops);
             }
             OpCall::GroupNorm { x, groups, relu } => {
                 let xv = var(x)?;
