@@ -2,7 +2,7 @@
 //! forward pass and for both gradients, wrapped as candle custom ops so autograd keeps working.
 
 use super::im2col::{
-    col2im, col2im_ld, im2col, im2col_ld, inner_par, matmul, split_over_batch, threads, Elem, Geom,
+    self, col2im, col2im_ld, im2col_ld, inner_par, matmul, split_over_batch, threads, Elem, Geom,
 };
 use candle_core::{bail, CpuStorage, CustomOp2, Layout, Result, Shape, Tensor};
 use gemm::Parallelism;
@@ -158,39 +158,90 @@ fn grad_weight_batched<T: Elem>(g: &Geom, x: &[T], dy: &[T]) -> Vec<T> {
     dw
 }
 
-/// y[n][o][p] = W[o][k] * col_n[k][p].
+/// Most entries of an unfolded tile: 128K (512 KB of f32), so that a tile and gemm's packed
+/// copy of it stay in one core's L2 cache (2 MB here) instead of streaming from memory. Larger
+/// per-image unfoldings (the 7x7 stem: 392 x 4096 entries at 128x128) go by bands of output rows.
+const TILE_ENTRIES: usize = 1 << 17;
+
+thread_local! {
+    static TILE_OVERRIDE: Cell<Option<usize>> = const { Cell::new(None) };
+}
+
+/// Sets the unfolded tile's size limit (entries) for this thread's ops (None: `TILE_ENTRIES`);
+/// tests use tiny limits so that banding runs on small shapes.
+#[cfg(test)]
+pub(crate) fn set_tile_entries(n: Option<usize>) {
+    TILE_OVERRIDE.with(|c| c.set(n));
+}
+
+/// Output rows per band of the per-image unfolding.
+fn band_rows(g: &Geom) -> usize {
+    let limit = TILE_OVERRIDE.with(|c| c.get()).unwrap_or(TILE_ENTRIES);
+    (limit / (g.k() * g.ow).max(1)).clamp(1, g.oh.max(1))
+}
+
+/// Per-worker scratch of the per-image paths: the unfolded band and the input's stride phases.
+type Scratch<T> = (Vec<T>, Vec<T>);
+
+/// Calls `f(oy0, oy1, band)` for each band of `rows` output rows of image `x`, `band` holding
+/// its unfolding as a [k][(oy1 - oy0) * ow] matrix.
+fn for_each_band<T: Elem>(
+    g: &Geom,
+    rows: usize,
+    x: &[T],
+    (col, phases): &mut Scratch<T>,
+    mut f: impl FnMut(usize, usize, &[T]),
+) {
+    let src = im2col::split_phases(g, x, phases);
+    for oy0 in (0..g.oh).step_by(rows) {
+        let oy1 = (oy0 + rows).min(g.oh);
+        let tp = (oy1 - oy0) * g.ow;
+        let band = &mut col[..g.k() * tp];
+        im2col::im2col_rows(g, x, src, band, tp, oy0, oy1);
+        f(oy0, oy1, band);
+    }
+}
+
+fn scratch<T: Elem>(g: &Geom, rows: usize) -> Scratch<T> {
+    (vec![T::ZERO; g.k() * rows * g.ow], Vec::new())
+}
+
+/// y[n][o][p] = W[o][k] * col_n[k][p], by bands of output rows (see `TILE_ENTRIES`).
 pub(crate) fn forward<T: Elem>(g: &Geom, x: &[T], w: &[T]) -> Vec<T> {
     if batched_layout(g) {
         return forward_batched(g, x, w);
     }
-    let (k, p) = (g.k(), g.p());
+    let (k, p, img_len) = (g.k(), g.p(), g.c * g.h * g.w);
     let mut y = vec![T::ZERO; g.n * g.o * p];
     let batched = split_over_batch(g.n);
-    // One unfolding buffer per worker, reused across its images (im2col writes every entry).
-    let one = |col: &mut Vec<T>, (img, y_img): (usize, &mut [T])| {
-        im2col(g, &x[img * g.c * g.h * g.w..][..g.c * g.h * g.w], col);
-        matmul(
-            (g.o, p, k),
-            y_img,
-            (p, 1),
-            false,
-            w,
-            (k, 1),
-            col,
-            (p, 1),
-            inner_par(batched),
-        );
+    // Read here, on the caller's thread (the override is thread-local), not in the workers.
+    let rows = band_rows(g);
+    // One scratch per worker, reused across its images (im2col writes every entry it reads).
+    let one = |sc: &mut Scratch<T>, (img, y_img): (usize, &mut [T])| {
+        for_each_band(g, rows, &x[img * img_len..][..img_len], sc, |oy0, oy1, band| {
+            let tp = (oy1 - oy0) * g.ow;
+            matmul(
+                (g.o, tp, k),
+                &mut y_img[oy0 * g.ow..],
+                (p, 1),
+                false,
+                w,
+                (k, 1),
+                band,
+                (tp, 1),
+                inner_par(batched),
+            );
+        });
     };
-    let buffer = || vec![T::ZERO; k * p];
     if batched {
         y.par_chunks_mut(g.o * p)
             .enumerate()
-            .for_each_init(buffer, one);
+            .for_each_init(|| scratch(g, rows), one);
     } else {
-        let mut col = buffer();
+        let mut sc = scratch(g, rows);
         y.chunks_mut(g.o * p)
             .enumerate()
-            .for_each(|item| one(&mut col, item));
+            .for_each(|item| one(&mut sc, item));
     }
     y
 }
@@ -243,24 +294,29 @@ pub(crate) fn grad_weight<T: Elem>(g: &Geom, x: &[T], dy: &[T]) -> Vec<T> {
     let batched = split_over_batch(g.n);
     let chunks = if batched { threads() } else { 1 };
     let per_chunk = g.n.div_ceil(chunks);
+    let rows = band_rows(g);
     let partial = |chunk: usize| {
         let mut dw = vec![T::ZERO; g.o * k];
-        let mut col = vec![T::ZERO; k * p];
+        let mut sc = scratch(g, rows);
+        let mut first = true;
         for img in chunk * per_chunk..((chunk + 1) * per_chunk).min(g.n) {
-            im2col(g, &x[img * img_len..][..img_len], &mut col);
             let dy_img = &dy[img * g.o * p..][..g.o * p];
-            // col^T is col read with row stride 1 and column stride p.
-            matmul(
-                (g.o, k, p),
-                &mut dw,
-                (k, 1),
-                img > chunk * per_chunk,
-                dy_img,
-                (p, 1),
-                &col,
-                (1, p),
-                inner_par(batched),
-            );
+            for_each_band(g, rows, &x[img * img_len..][..img_len], &mut sc, |oy0, oy1, band| {
+                let tp = (oy1 - oy0) * g.ow;
+                // The band's transpose is the band read with row stride 1 and column stride tp.
+                matmul(
+                    (g.o, k, tp),
+                    &mut dw,
+                    (k, 1),
+                    !first,
+                    &dy_img[oy0 * g.ow..],
+                    (p, 1),
+                    band,
+                    (1, tp),
+                    inner_par(batched),
+                );
+                first = false;
+            });
         }
         dw
     };

@@ -2,6 +2,7 @@
 //! against central finite differences, the switch, and the fallbacks.
 
 use super::test_util::{det, rel_err};
+use super::conv2d::set_tile_entries;
 use super::{
     conv2d, conv2d_fast, conv2d_plain, fast_ops, set_conv_strategy, set_fast_ops, ConvStrategy,
 };
@@ -22,8 +23,9 @@ type Case = (
 
 /// Odd shapes on purpose: batch 1 (threads inside gemm) and batch >= 2 (threads across images),
 /// non-square 7x5 images, 3->5 and 8->13 channels, strides 1 and 2, padding 0 and 1, a
-/// non-square kernel and a 1x1 kernel.
-const CASES: [Case; 7] = [
+/// non-square kernel, a 1x1 kernel, and a 5x5 stride-2 kernel (whose unfolding reads the input's
+/// stride phases, as the 7x7 stem's does).
+const CASES: [Case; 8] = [
     (1, 3, 7, 5, 5, 3, 3, 1, 0),
     (1, 3, 7, 5, 5, 3, 3, 2, 1),
     (2, 8, 7, 5, 13, 3, 3, 1, 1),
@@ -31,6 +33,7 @@ const CASES: [Case; 7] = [
     (2, 3, 7, 5, 5, 3, 3, 2, 1),
     (2, 3, 6, 5, 4, 2, 3, 2, 1),
     (3, 8, 7, 5, 13, 1, 1, 1, 0),
+    (2, 3, 9, 8, 4, 5, 5, 2, 2),
 ];
 
 fn inputs(case: Case, dtype: DType) -> Result<(Tensor, Tensor)> {
@@ -94,6 +97,34 @@ fn fast_gradients_match_plain_candle_gradients() -> Result<()> {
                         "{strategy:?} {dtype:?} case {case:?} gradient {i}: relative error {err}"
                     );
                 }
+            }
+        }
+    }
+    set_conv_strategy(ConvStrategy::Auto);
+    Ok(())
+}
+
+/// The per-image path unfolding by bands of output rows (one row, two rows, ragged last band)
+/// gives what the whole unfolding gives, forward and both gradients, in f64.
+#[test]
+fn banded_unfolding_matches_plain_candle() -> Result<()> {
+    set_conv_strategy(ConvStrategy::PerImage);
+    for case in CASES {
+        let (_, c, _, w, _, kh, kw, stride, pad) = case;
+        let ow = (w + 2 * pad - kw) / stride + 1;
+        for rows in [1, 2] {
+            // Exactly `rows` output rows of the unfolding per band.
+            set_tile_entries(Some(rows * c * kh * kw * ow));
+            let fast = grads(conv2d_fast, case, DType::F64)?;
+            let (x, w) = inputs(case, DType::F64)?;
+            let y = conv2d_fast(&x, &w, case.7, case.8)?;
+            set_tile_entries(None);
+            let plain = grads(conv2d_plain, case, DType::F64)?;
+            let err = rel_err(&y, &conv2d_plain(&x, &w, case.7, case.8)?)?;
+            assert!(err <= 1e-12, "case {case:?}, {rows} rows: forward error {err}");
+            for (i, (f, p)) in fast.iter().zip(&plain).enumerate() {
+                let err = rel_err(f, p)?;
+                assert!(err <= 1e-12, "case {case:?}, {rows} rows: gradient {i} error {err}");
             }
         }
     }

@@ -2,6 +2,7 @@
 //! models call `ops::conv2d` etc. as ordinary candle code and a flag picks fast path or plain candle.
 
 mod conv2d;
+mod cue_l1;
 #[cfg(test)]
 mod conv2d_tests;
 mod eltwise;
@@ -17,6 +18,7 @@ mod test_util;
 mod warp;
 
 pub use conv2d::{set_conv_strategy, ConvStrategy, AUTO_MIN_PIXELS};
+pub use cue_l1::{cue_l1_fast, cue_l1_plain, CueL1};
 pub use softmax::{softmax_expectation, softmax_expectation_fast, softmax_expectation_plain};
 pub use ssim::{ssim_dissimilarity_fast, ssim_dissimilarity_plain};
 pub use warp::{bilinear_sample, bilinear_sample_fast, bilinear_sample_plain, inside_mask};
@@ -84,6 +86,16 @@ pub fn ssim_dissimilarity(x: &Tensor, y: &Tensor) -> Result<Tensor> {
         ssim_dissimilarity_fast(x, y)
     } else {
         ssim_dissimilarity_plain(x, y)
+    }
+}
+
+/// The reprojection loss's L1 terms in one pass: sum_c w_c |src_c - ref_c| per pixel, the
+/// reference being `tgt`'s channel c, or `depth_ref` for `op.depth_channel` (see `cue_l1`).
+pub fn cue_l1(src: &Tensor, tgt: &Tensor, depth_ref: &Tensor, op: &CueL1) -> Result<Tensor> {
+    if fast_ops() {
+        cue_l1_fast(src, tgt, depth_ref, op)
+    } else {
+        cue_l1_plain(src, tgt, depth_ref, op)
     }
 }
 

@@ -78,10 +78,11 @@ fn argmax<T: Real>(
     for iy in y0..y1 {
         let row = &plane[iy * w + x0..iy * w + x1];
         for (j, &v) in row.iter().enumerate() {
-            if v > best || v.nan() {
-                best = v;
-                at = iy * w + x0 + j;
-            }
+            // Branch-free (selects, not jumps): on real activations the comparison's outcome is
+            // unpredictable, and mispredictions were most of this op's time.
+            let take = (v > best) | v.nan();
+            best = if take { v } else { best };
+            at = if take { iy * w + x0 + j } else { at };
         }
     }
     (best, at)

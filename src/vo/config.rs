@@ -126,24 +126,34 @@ mod tests {
     fn shipped_configs_parse_and_round_trip() {
         let root = Path::new(env!("CARGO_MANIFEST_DIR")).join("configs");
         let mut paths = vec![root.join("paper.toml"), root.join("cpu.toml")];
-        let mut table: Vec<PathBuf> = std::fs::read_dir(root.join("table3"))
-            .unwrap()
-            .map(|e| e.unwrap().path())
-            .collect();
-        table.sort();
+        let listing = |dir: &str| -> Vec<PathBuf> {
+            let mut v: Vec<PathBuf> = std::fs::read_dir(root.join(dir))
+                .unwrap()
+                .map(|e| e.unwrap().path())
+                .collect();
+            v.sort();
+            v
+        };
+        let table = listing("table3");
         assert_eq!(
             table.len(),
             7,
             "six Table III rows and the supervised baseline"
         );
         paths.extend(table);
-        let mut baselines: Vec<PathBuf> = std::fs::read_dir(root.join("baselines"))
-            .unwrap()
-            .map(|e| e.unwrap().path())
-            .collect();
-        baselines.sort();
+        let baselines = listing("baselines");
         assert_eq!(baselines.len(), 2, "the CPU profile's two baselines");
         paths.extend(baselines);
+        // Second seeds: the same schedules as cpu.toml and the regression baseline, seed 1.
+        let seeds = listing("seeds");
+        assert_eq!(seeds.len(), 2, "a second seed of each CPU-profile head");
+        for p in &seeds {
+            let c = VoConfig::load(p).unwrap();
+            assert_eq!(c.train.seed, 1, "{}", p.display());
+            let cpu = VoConfig::load(&root.join("cpu.toml")).unwrap();
+            assert_eq!(c.train.epochs, cpu.train.epochs, "{}", p.display());
+        }
+        paths.extend(seeds);
         for p in paths {
             let c = VoConfig::load(&p).unwrap();
             let name = p.file_name().unwrap().to_string_lossy().to_string();

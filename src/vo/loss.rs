@@ -65,19 +65,28 @@ fn pixel_error(
     point_depth: &Tensor,
     cfg: &LossConfig,
 ) -> Result<Tensor> {
-    let rgb = |t: &Tensor| t.narrow(1, cues::RGB.start, 3);
-    let (sr, tr) = (rgb(src)?, rgb(tgt)?);
-    let mut e = ((&sr - &tr)?.abs()?.mean_keepdim(1)? * cfg.rgb_l1)?;
+    // The L1 terms in one fused pass: RGB and edges averaged over their channels, depth against
+    // the point's depth in the source camera.
+    let mut weights = vec![0.0; CUE_CHANNELS];
+    for c in cues::RGB {
+        weights[c] = cfg.rgb_l1 / cues::RGB.len() as f64;
+    }
+    if cfg.cues.depth() {
+        weights[cues::DEPTH.start] = cfg.depth;
+    }
+    if cfg.cues.edge() {
+        for c in cues::EDGE {
+            weights[c] = cfg.edge / cues::EDGE.len() as f64;
+        }
+    }
+    let l1 = ops::CueL1 {
+        weights,
+        depth_channel: Some(cues::DEPTH.start),
+    };
+    let mut e = ops::cue_l1(src, tgt, point_depth, &l1)?;
     if cfg.rgb_ssim != 0.0 {
-        e = (e + (ssim_dissimilarity(&sr, &tr)?.mean_keepdim(1)? * cfg.rgb_ssim)?)?;
-    }
-    if cfg.cues.depth() && cfg.depth != 0.0 {
-        let sd = src.narrow(1, cues::DEPTH.start, 1)?;
-        e = (e + ((sd - point_depth)?.abs()? * cfg.depth)?)?;
-    }
-    if cfg.cues.edge() && cfg.edge != 0.0 {
-        let edge = |t: &Tensor| t.narrow(1, cues::EDGE.start, 3);
-        e = (e + ((edge(src)? - edge(tgt)?)?.abs()?.mean_keepdim(1)? * cfg.edge)?)?;
+        let rgb = |t: &Tensor| t.narrow(1, cues::RGB.start, cues::RGB.len());
+        e = (e + (ssim_dissimilarity(&rgb(src)?, &rgb(tgt)?)?.mean_keepdim(1)? * cfg.rgb_ssim)?)?;
     }
     Ok(e)
 }
