@@ -1,6 +1,13 @@
 //! The `uvonav` binary: parses the command line and hands over to `uvonav::cli`.
 
 fn main() {
+    // Printing into a closed pipe (`uvonav ... | head`) ends the process quietly, as for any Unix
+    // tool, instead of panicking on the write error.
+    #[cfg(unix)]
+    // SAFETY: sets this process's SIGPIPE action to the default, before any thread starts.
+    unsafe {
+        libc::signal(libc::SIGPIPE, libc::SIG_DFL);
+    }
     if let Err(e) = uvonav::cli::run() {
         eprintln!("error: {e:#}");
         std::process::exit(1);
