@@ -218,20 +218,26 @@ pub(crate) fn forward<T: Elem>(g: &Geom, x: &[T], w: &[T]) -> Vec<T> {
     let rows = band_rows(g);
     // One scratch per worker, reused across its images (im2col writes every entry it reads).
     let one = |sc: &mut Scratch<T>, (img, y_img): (usize, &mut [T])| {
-        for_each_band(g, rows, &x[img * img_len..][..img_len], sc, |oy0, oy1, band| {
-            let tp = (oy1 - oy0) * g.ow;
-            matmul(
-                (g.o, tp, k),
-                &mut y_img[oy0 * g.ow..],
-                (p, 1),
-                false,
-                w,
-                (k, 1),
-                band,
-                (tp, 1),
-                inner_par(batched),
-            );
-        });
+        for_each_band(
+            g,
+            rows,
+            &x[img * img_len..][..img_len],
+            sc,
+            |oy0, oy1, band| {
+                let tp = (oy1 - oy0) * g.ow;
+                matmul(
+                    (g.o, tp, k),
+                    &mut y_img[oy0 * g.ow..],
+                    (p, 1),
+                    false,
+                    w,
+                    (k, 1),
+                    band,
+                    (tp, 1),
+                    inner_par(batched),
+                );
+            },
+        );
     };
     if batched {
         y.par_chunks_mut(g.o * p)
@@ -301,22 +307,28 @@ pub(crate) fn grad_weight<T: Elem>(g: &Geom, x: &[T], dy: &[T]) -> Vec<T> {
         let mut first = true;
         for img in chunk * per_chunk..((chunk + 1) * per_chunk).min(g.n) {
             let dy_img = &dy[img * g.o * p..][..g.o * p];
-            for_each_band(g, rows, &x[img * img_len..][..img_len], &mut sc, |oy0, oy1, band| {
-                let tp = (oy1 - oy0) * g.ow;
-                // The band's transpose is the band read with row stride 1 and column stride tp.
-                matmul(
-                    (g.o, k, tp),
-                    &mut dw,
-                    (k, 1),
-                    !first,
-                    &dy_img[oy0 * g.ow..],
-                    (p, 1),
-                    band,
-                    (1, tp),
-                    inner_par(batched),
-                );
-                first = false;
-            });
+            for_each_band(
+                g,
+                rows,
+                &x[img * img_len..][..img_len],
+                &mut sc,
+                |oy0, oy1, band| {
+                    let tp = (oy1 - oy0) * g.ow;
+                    // The band's transpose is the band read with row stride 1 and column stride tp.
+                    matmul(
+                        (g.o, k, tp),
+                        &mut dw,
+                        (k, 1),
+                        !first,
+                        &dy_img[oy0 * g.ow..],
+                        (p, 1),
+                        band,
+                        (1, tp),
+                        inner_par(batched),
+                    );
+                    first = false;
+                },
+            );
         }
         dw
     };

@@ -1,8 +1,8 @@
 //! Tests of the fast conv2d: forward and gradients against plain candle on odd shapes, gradients
 //! against central finite differences, the switch, and the fallbacks.
 
-use super::test_util::{det, rel_err};
 use super::conv2d::set_tile_entries;
+use super::test_util::{det, rel_err};
 use super::{
     conv2d, conv2d_fast, conv2d_plain, fast_ops, set_conv_strategy, set_fast_ops, ConvStrategy,
 };
@@ -121,10 +121,16 @@ fn banded_unfolding_matches_plain_candle() -> Result<()> {
             set_tile_entries(None);
             let plain = grads(conv2d_plain, case, DType::F64)?;
             let err = rel_err(&y, &conv2d_plain(&x, &w, case.7, case.8)?)?;
-            assert!(err <= 1e-12, "case {case:?}, {rows} rows: forward error {err}");
+            assert!(
+                err <= 1e-12,
+                "case {case:?}, {rows} rows: forward error {err}"
+            );
             for (i, (f, p)) in fast.iter().zip(&plain).enumerate() {
                 let err = rel_err(f, p)?;
-                assert!(err <= 1e-12, "case {case:?}, {rows} rows: gradient {i} error {err}");
+                assert!(
+                    err <= 1e-12,
+                    "case {case:?}, {rows} rows: gradient {i} error {err}"
+                );
             }
         }
     }

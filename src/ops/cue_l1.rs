@@ -237,7 +237,13 @@ impl CustomOp3 for Fused {
         // source's on every channel it is the reference of.
         let d_tgt = if tgt.track_op() {
             let keep: Vec<f64> = (0..c)
-                .map(|ch| if self.0.depth_channel == Some(ch) { 0.0 } else { -1.0 })
+                .map(|ch| {
+                    if self.0.depth_channel == Some(ch) {
+                        0.0
+                    } else {
+                        -1.0
+                    }
+                })
                 .collect();
             let keep = Tensor::from_vec(keep, (1, c, 1, 1), src.device())?.to_dtype(src.dtype())?;
             Some(d_src.broadcast_mul(&keep)?)
@@ -346,7 +352,10 @@ mod tests {
                 let plain = run(cue_l1_plain, dims, &op)?;
                 for (i, (f, p)) in fast.iter().zip(&plain).enumerate() {
                     let e = rel_err(f, p)?;
-                    assert!(e < 1e-12, "{dims:?} {depth_channel:?} output {i}: error {e}");
+                    assert!(
+                        e < 1e-12,
+                        "{dims:?} {depth_channel:?} output {i}: error {e}"
+                    );
                 }
             }
         }
@@ -363,7 +372,9 @@ mod tests {
         let d = det(&[2, 1, 3, 5], 23, DType::F64)?;
         let r = det(&[2, 1, 3, 5], 24, DType::F64)?;
         let f = |s: &Tensor, d: &Tensor| -> Result<f64> {
-            (cue_l1_fast(s, &t, d, &op)? * &r)?.sum_all()?.to_scalar::<f64>()
+            (cue_l1_fast(s, &t, d, &op)? * &r)?
+                .sum_all()?
+                .to_scalar::<f64>()
         };
         let eps = 1e-6;
         let sv = s.flatten_all()?.to_vec1::<f64>()?;

@@ -2,9 +2,9 @@
 //! models call `ops::conv2d` etc. as ordinary candle code and a flag picks fast path or plain candle.
 
 mod conv2d;
-mod cue_l1;
 #[cfg(test)]
 mod conv2d_tests;
+mod cue_l1;
 mod eltwise;
 mod group_norm;
 mod im2col;
