@@ -6,7 +6,7 @@
 //!
 //! Gradient of |d| at d = 0: +1, as candle's own `abs` has it, so both paths agree exactly.
 
-use super::eltwise::{fast_ok, input, is_f64, Real, GRAIN};
+use super::eltwise::{dispatch, fast_ok, Kernel, Real, GRAIN};
 use candle_core::{bail, CpuStorage, CustomOp3, Layout, Result, Shape, Tensor};
 use rayon::prelude::*;
 
@@ -185,6 +185,32 @@ fn backward<T: Real>(
     out
 }
 
+/// The kernels for `dispatch`: (op, channels, pixels per plane).
+struct ForwardKernel<'a>(&'a CueL1, usize, usize);
+struct BackwardKernel<'a>(&'a CueL1, usize, usize);
+
+impl Kernel<3> for ForwardKernel<'_> {
+    fn run<T: Real>(&self, [s, t, d]: [&[T]; 3]) -> Vec<T> {
+        forward(self.0, s, t, d, self.1, self.2)
+    }
+}
+
+impl Kernel<3> for BackwardKernel<'_> {
+    /// `dg` is (B, 2, hw): per image its reference plane, then its gradient plane.
+    fn run<T: Real>(&self, [s, t, dg]: [&[T]; 3]) -> Vec<T> {
+        let hw = self.2;
+        let (mut d, mut g) = (
+            Vec::with_capacity(dg.len() / 2),
+            Vec::with_capacity(dg.len() / 2),
+        );
+        for img in dg.chunks_exact(2 * hw) {
+            d.extend_from_slice(&img[..hw]);
+            g.extend_from_slice(&img[hw..]);
+        }
+        backward(self.0, s, t, &d, &g, self.1, hw)
+    }
+}
+
 impl CustomOp3 for Fused {
     fn name(&self) -> &'static str {
         "fast-cue-l1"
@@ -199,23 +225,8 @@ impl CustomOp3 for Fused {
         l3: &Layout,
     ) -> Result<(CpuStorage, Shape)> {
         let (b, c, h, w) = l1.shape().dims4()?;
-        let name = self.name();
-        fn run<T: Real>(
-            op: &CueL1,
-            n: &str,
-            a: [(&CpuStorage, &Layout); 3],
-            c: usize,
-            hw: usize,
-        ) -> Result<CpuStorage> {
-            let [s, t, d] = a.map(|(st, l)| input::<T>(n, st, l));
-            Ok(T::storage(forward::<T>(op, s?, t?, d?, c, hw)))
-        }
-        let args = [(s1, l1), (s2, l2), (s3, l3)];
-        let out = if is_f64(name, s1)? {
-            run::<f64>(&self.0, name, args, c, h * w)?
-        } else {
-            run::<f32>(&self.0, name, args, c, h * w)?
-        };
+        let k = ForwardKernel(&self.0, c, h * w);
+        let out = dispatch(self.name(), [(s1, l1), (s2, l2), (s3, l3)], &k)?;
         Ok((out, Shape::from((b, 1, h, w))))
     }
     fn bwd(
@@ -274,30 +285,8 @@ impl CustomOp3 for FusedGrad {
     ) -> Result<(CpuStorage, Shape)> {
         let (b, c, h, w) = l1.shape().dims4()?;
         let hw = h * w;
-        let name = self.name();
-        fn run<T: Real>(
-            op: &CueL1,
-            n: &str,
-            a: [(&CpuStorage, &Layout); 3],
-            (b, c, hw): (usize, usize, usize),
-        ) -> Result<CpuStorage> {
-            let [s, t, dg] = a.map(|(st, l)| input::<T>(n, st, l));
-            let dg = dg?;
-            // Unstack (B, 2, hw): per image its reference plane, then its gradient plane.
-            let mut d = Vec::with_capacity(b * hw);
-            let mut g = Vec::with_capacity(b * hw);
-            for img in dg.chunks_exact(2 * hw) {
-                d.extend_from_slice(&img[..hw]);
-                g.extend_from_slice(&img[hw..]);
-            }
-            Ok(T::storage(backward::<T>(op, s?, t?, &d, &g, c, hw)))
-        }
-        let args = [(s1, l1), (s2, l2), (s3, l3)];
-        let out = if is_f64(name, s1)? {
-            run::<f64>(&self.0, name, args, (b, c, hw))?
-        } else {
-            run::<f32>(&self.0, name, args, (b, c, hw))?
-        };
+        let k = BackwardKernel(&self.0, c, hw);
+        let out = dispatch(self.name(), [(s1, l1), (s2, l2), (s3, l3)], &k)?;
         Ok((out, Shape::from(b * c * hw + b * hw)))
     }
 }

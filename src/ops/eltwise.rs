@@ -107,6 +107,36 @@ pub(super) fn input<'a, T: Real>(name: &str, s: &'a CpuStorage, l: &Layout) -> R
     }
 }
 
+/// A kernel over `N` inputs of one float type, written once for f32 and f64.
+pub(super) trait Kernel<const N: usize> {
+    fn run<T: Real>(&self, inputs: [&[T]; N]) -> Vec<T>;
+}
+
+/// Runs `k` on the inputs' contiguous f32 or f64 data (the first input's dtype decides; all must
+/// share it): the dtype dispatch of a custom op's `cpu_fwd`, in one place.
+pub(super) fn dispatch<const N: usize, K: Kernel<N>>(
+    name: &str,
+    args: [(&CpuStorage, &Layout); N],
+    k: &K,
+) -> Result<CpuStorage> {
+    fn go<T: Real, const N: usize, K: Kernel<N>>(
+        name: &str,
+        args: [(&CpuStorage, &Layout); N],
+        k: &K,
+    ) -> Result<CpuStorage> {
+        let mut data: [&[T]; N] = [&[]; N];
+        for (slot, (s, l)) in data.iter_mut().zip(args) {
+            *slot = input::<T>(name, s, l)?;
+        }
+        Ok(T::storage(k.run(data)))
+    }
+    if is_f64(name, args[0].0)? {
+        go::<f64, N, K>(name, args, k)
+    } else {
+        go::<f32, N, K>(name, args, k)
+    }
+}
+
 /// Whether tensors can take a fast path: all on the CPU, all f32 or all f64, and not empty.
 pub(super) fn fast_ok(ts: &[&Tensor]) -> bool {
     let dtype = ts[0].dtype();

@@ -162,7 +162,7 @@ pub(super) fn im2col_ld<T: Elem>(g: &Geom, x: &[T], col: &mut [T], ld: usize) {
 pub(super) fn split_phases<'b, T: Elem>(g: &Geom, x: &[T], buf: &'b mut Vec<T>) -> Option<&'b [T]> {
     let s = g.stride;
     // Worth a pass over the input only where many taps read each phase row (the 7x7 stem:
-    // measured 42 -> 66 GFLOP/s forward + backward at 128x128); a 1x1 or 3x3 strided tap row
+    // 42 -> 66 GFLOP/s forward + backward at 128x128, measured together with the banding); a 1x1 or 3x3 strided tap row
     // is gathered directly.
     if s == 1 || g.kw <= 3 {
         return None;

@@ -7,7 +7,7 @@
 //! D = Exx - mx^2 + Eyy - my^2 + c2; each window's gradient with respect to its five statistics is
 //! scattered back to the pixels it averaged (the adjoint of the reflect-padded box).
 
-use super::eltwise::{fast_ok, input, is_f64, Real};
+use super::eltwise::{dispatch, fast_ok, Kernel, Real};
 use candle_core::{CpuStorage, CustomOp2, CustomOp3, Layout, Result, Shape, Tensor};
 use rayon::prelude::*;
 
@@ -164,6 +164,26 @@ fn backward<T: Real>(x: &[T], y: &[T], g: &[T], h: usize, w: usize) -> Vec<T> {
     out
 }
 
+/// The two kernels for `dispatch`, over (H, W) planes.
+struct Forward {
+    h: usize,
+    w: usize,
+}
+struct Backward {
+    h: usize,
+    w: usize,
+}
+impl Kernel<2> for Forward {
+    fn run<T: Real>(&self, [x, y]: [&[T]; 2]) -> Vec<T> {
+        forward(x, y, self.h, self.w)
+    }
+}
+impl Kernel<3> for Backward {
+    fn run<T: Real>(&self, [x, y, g]: [&[T]; 3]) -> Vec<T> {
+        backward(x, y, g, self.h, self.w)
+    }
+}
+
 struct Ssim;
 /// (x, y, dOut) -> [dx; dy]; no backward of its own.
 struct SsimGrad;
@@ -180,26 +200,7 @@ impl CustomOp2 for Ssim {
         l2: &Layout,
     ) -> Result<(CpuStorage, Shape)> {
         let (_, _, h, w) = l1.shape().dims4()?;
-        let name = self.name();
-        fn run<T: Real>(
-            n: &str,
-            s: [(&CpuStorage, &Layout); 2],
-            h: usize,
-            w: usize,
-        ) -> Result<CpuStorage> {
-            Ok(T::storage(forward::<T>(
-                input(n, s[0].0, s[0].1)?,
-                input(n, s[1].0, s[1].1)?,
-                h,
-                w,
-            )))
-        }
-        let args = [(s1, l1), (s2, l2)];
-        let out = if is_f64(name, s1)? {
-            run::<f64>(name, args, h, w)?
-        } else {
-            run::<f32>(name, args, h, w)?
-        };
+        let out = dispatch(self.name(), [(s1, l1), (s2, l2)], &Forward { h, w })?;
         Ok((out, l1.shape().clone()))
     }
     fn bwd(
@@ -235,22 +236,11 @@ impl CustomOp3 for SsimGrad {
     ) -> Result<(CpuStorage, Shape)> {
         let dims = l1.shape().dims4()?;
         let (_, _, h, w) = dims;
-        let name = self.name();
-        fn run<T: Real>(
-            n: &str,
-            s: [(&CpuStorage, &Layout); 3],
-            h: usize,
-            w: usize,
-        ) -> Result<CpuStorage> {
-            let [x, y, g] = s.map(|(st, l)| input::<T>(n, st, l));
-            Ok(T::storage(backward::<T>(x?, y?, g?, h, w)))
-        }
-        let args = [(s1, l1), (s2, l2), (s3, l3)];
-        let out = if is_f64(name, s1)? {
-            run::<f64>(name, args, h, w)?
-        } else {
-            run::<f32>(name, args, h, w)?
-        };
+        let out = dispatch(
+            self.name(),
+            [(s1, l1), (s2, l2), (s3, l3)],
+            &Backward { h, w },
+        )?;
         let (b, c, _, _) = dims;
         Ok((out, Shape::from((2, b, c, h, w))))
     }
