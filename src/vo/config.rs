@@ -154,6 +154,16 @@ mod tests {
             assert_eq!(c.train.epochs, cpu.train.epochs, "{}", p.display());
         }
         paths.extend(seeds);
+        // The volume-floor experiment: cpu.toml plus the floor, seeds 0 and 1.
+        let floor = listing("floor");
+        assert_eq!(floor.len(), 2, "the volume floor on two seeds");
+        for p in &floor {
+            let c = VoConfig::load(p).unwrap();
+            assert!(c.loss.volume_std_weight > 0.0 && c.loss.volume_std_floor_bins > 0.0);
+            let cpu = VoConfig::load(&root.join("cpu.toml")).unwrap();
+            assert_eq!(c.train.epochs, cpu.train.epochs, "{}", p.display());
+        }
+        paths.extend(floor);
         for p in paths {
             let c = VoConfig::load(&p).unwrap();
             let name = p.file_name().unwrap().to_string_lossy().to_string();

@@ -64,6 +64,9 @@ pub struct EvalReport {
     pub rpe_rotation_rad: f32,
     /// Mean per-step errors by action (forward, left, right): (count, cm, rad).
     pub by_action: [(usize, f32, f32); 3],
+    /// CP-Net only: the mean std of the network's LM volumes by action (forward, left, right),
+    /// each (lateral m, forward m, yaw rad).
+    pub volume_std_by_action: Option<[[f32; 3]; 3]>,
 }
 
 impl EvalReport {
@@ -100,6 +103,23 @@ impl EvalReport {
                 "vo per-step MAE {name}: translation {t:.3} cm, rotation {r:.5} rad ({n} steps)"
             ));
         }
+        if let Some(sd) = &self.volume_std_by_action {
+            let part = |i: usize| {
+                format!(
+                    "{} {:.4} m / {:.4} m / {:.4} rad",
+                    ["forward", "turn left", "turn right"][i],
+                    sd[i][0],
+                    sd[i][1],
+                    sd[i][2]
+                )
+            };
+            v.push(format!(
+                "cp-net volume std (lateral / forward / yaw) by action: {}; {}; {}",
+                part(0),
+                part(1),
+                part(2)
+            ));
+        }
         v
     }
 }
@@ -130,10 +150,23 @@ pub fn predict_pairs(
     batch: usize,
     sigma: f32,
 ) -> Result<Vec<[f32; 3]>> {
+    Ok(predict_pairs_with_spread(net, data, pairs, batch, sigma)?.0)
+}
+
+/// As `predict_pairs`, plus each pair's LM volume std (CP-Net head only; see
+/// `PoseOutput::volume_std`).
+pub fn predict_pairs_with_spread(
+    net: &CpNet,
+    data: &VoData,
+    pairs: &[(usize, usize)],
+    batch: usize,
+    sigma: f32,
+) -> Result<(Vec<[f32; 3]>, Option<Vec<[f32; 3]>>)> {
     let dev = Device::Cpu;
     let input = net.cfg.input;
     let (w, h) = (data.width, data.height);
     let mut out = Vec::with_capacity(pairs.len());
+    let mut spread: Option<Vec<[f32; 3]>> = None;
     for chunk in pairs.chunks(batch.max(1)) {
         let v: Vec<f32> = {
             use rayon::prelude::*;
@@ -144,9 +177,13 @@ pub fn predict_pairs(
             per.concat()
         };
         let x = Tensor::from_vec(v, (chunk.len(), 2 * input.channels(), h, w), &dev)?;
-        out.extend(net.forward(&x)?.motion.to_rows()?);
+        let o = net.forward(&x)?;
+        out.extend(o.motion.to_rows()?);
+        if let Some(s) = o.volume_std(&net.cfg.bins)? {
+            spread.get_or_insert_with(Vec::new).extend(s);
+        }
     }
-    Ok(out)
+    Ok((out, spread))
 }
 
 /// Test-time refinement of each pair's estimate (see `vo::refine`); `iters` = 0 keeps `init`.
@@ -230,8 +267,11 @@ pub fn evaluate(
     let mut progress = Progress::new("steps", pairs.len());
     let mut est = Vec::with_capacity(pairs.len());
     let mut net_est = Vec::with_capacity(pairs.len());
+    let mut spreads: Vec<[f32; 3]> = Vec::new();
     for chunk in pairs.chunks(256) {
-        let p = predict_pairs(net, data, chunk, opts.batch, cfg.loss.edge_sigma)?;
+        let (p, sp) =
+            predict_pairs_with_spread(net, data, chunk, opts.batch, cfg.loss.edge_sigma)?;
+        spreads.extend(sp.unwrap_or_default());
         let r = refine_pairs(
             data,
             chunk,
@@ -273,6 +313,7 @@ pub fn evaluate(
         )?;
     }
     let mut by_action = [(0usize, 0f32, 0f32); 3];
+    let mut std_by_action = [[0f32; 3]; 3];
     for (k, &(_, b)) in pairs.iter().enumerate() {
         let slot = match data.frames[b].action {
             1 => 0,
@@ -283,13 +324,20 @@ pub fn evaluate(
         by_action[slot].0 += 1;
         by_action[slot].1 += cm[k];
         by_action[slot].2 += errs.rotation_rad[k];
+        if let Some(s) = spreads.get(k) {
+            for (acc, v) in std_by_action[slot].iter_mut().zip(s) {
+                *acc += v;
+            }
+        }
     }
-    for s in &mut by_action {
+    for (s, sd) in by_action.iter_mut().zip(&mut std_by_action) {
         if s.0 > 0 {
             s.1 /= s.0 as f32;
             s.2 /= s.0 as f32;
+            sd.iter_mut().for_each(|v| *v /= s.0 as f32);
         }
     }
+    let volume_std_by_action = (spreads.len() == pairs.len()).then_some(std_by_action);
     // Whole trajectories, integrated from the true start pose.
     let pose2 = |p: &crate::dataset::format::PoseRecord| {
         Pose2::new(p.position[0], p.position[2], p.yaw_rad)
@@ -373,6 +421,7 @@ pub fn evaluate(
         rpe_translation_m: (rt / rn.max(1) as f64).sqrt() as f32,
         rpe_rotation_rad: (rr / rn.max(1) as f64).sqrt() as f32,
         by_action,
+        volume_std_by_action,
     })
 }
 

@@ -33,6 +33,11 @@ pub struct LossConfig {
     /// Scales of the loss: 1 = full resolution only; k adds k-1 levels, each half the size of the
     /// one before (2x2 means of the cue images). Coarse levels widen the basin of the pose.
     pub scales: usize,
+    /// CP-Net only, not in the paper (0 = off): the floor, in bins, under the standard deviation
+    /// of each LM probability volume (see `volume_floor_penalty`).
+    pub volume_std_floor_bins: f64,
+    /// The weight of that floor's hinge.
+    pub volume_std_weight: f64,
 }
 
 impl Default for LossConfig {
@@ -48,8 +53,43 @@ impl Default for LossConfig {
             automask: true,
             edge_sigma: 1.0,
             scales: 1,
+            volume_std_floor_bins: 0.0,
+            volume_std_weight: 0.0,
         }
     }
+}
+
+/// A hinge on the log standard deviation of each LM probability volume below `floor_bins` bin
+/// steps: mean over rows, summed over the three volumes, times `weight`. Without labels, a volume
+/// can settle on one wrong bin for a whole class of inputs (seen: a seed that learned right turns
+/// at a tenth of their size, its yaw volume 0.003 rad wide). Its expectation then hardly moves,
+/// since d E / d l_k = p_k (v_k - E) shrinks with the spread, while d log(sigma) / d l_k =
+/// p_k ((v_k - E)^2 - sigma^2) / (2 sigma^2) does not; so the hinge widens such a volume again
+/// and the reprojection loss can move it. Above the floor it is exactly zero, and the
+/// expectation can take any value inside the range at any spread, so it does not bias the pose.
+pub fn volume_floor_penalty(
+    logits: &[Tensor; 3],
+    bins: &crate::vo::net::BinSet,
+    floor_bins: f64,
+    weight: f64,
+) -> Result<Tensor> {
+    let mut total: Option<Tensor> = None;
+    for (lg, b) in logits.iter().zip([&bins.lateral, &bins.forward, &bins.yaw]) {
+        let step = (b.hi - b.lo) as f64 / (b.n.max(2) - 1) as f64;
+        let v = Tensor::from_vec(b.values(), (1, b.n), lg.device())?.to_dtype(lg.dtype())?;
+        let p = candle_nn::ops::softmax(lg, candle_core::D::Minus1)?;
+        let e = p.broadcast_mul(&v)?.sum_keepdim(1)?;
+        let var = p.broadcast_mul(&v.broadcast_sub(&e)?.sqr()?)?.sum(1)?;
+        let log_sd = ((var + 1e-12)?.log()? * 0.5)?;
+        let hinge = (log_sd.neg()? + (floor_bins * step).ln())?
+            .relu()?
+            .mean_all()?;
+        total = Some(match total {
+            None => hinge,
+            Some(t) => (t + hinge)?,
+        });
+    }
+    Ok((total.expect("three volumes") * weight)?)
 }
 
 /// Error of an invalid candidate, so the minimum never picks it.
@@ -238,5 +278,53 @@ mod tests {
         let y = Tensor::rand(0f32, 1f32, (2, 3, 7, 9), &dev).unwrap();
         let d = ssim_dissimilarity(&x, &y).unwrap();
         assert!(d.mean_all().unwrap().to_scalar::<f32>().unwrap() > 0.1);
+    }
+
+    /// The volume floor is zero on wide volumes; on a volume settled on one bin it is positive and
+    /// its gradient stays O(1) where the expectation's has all but vanished.
+    #[test]
+    fn volume_floor_acts_only_below_the_floor_and_keeps_its_gradient() {
+        use crate::vo::net::{lm_expectation, BinSet};
+        use candle_core::{DType, Var};
+        let dev = Device::Cpu;
+        let bins = BinSet::default();
+        let zeros = |n: usize| Tensor::zeros((2, n), DType::F64, &dev).unwrap();
+        let wide = [
+            zeros(bins.lateral.n),
+            zeros(bins.forward.n),
+            zeros(bins.yaw.n),
+        ];
+        let p = volume_floor_penalty(&wide, &bins, 2.0, 1.0).unwrap();
+        assert_eq!(p.to_scalar::<f64>().unwrap(), 0.0);
+
+        // Yaw settled on bin 40 (0 rad): a logit gap of 16 leaves each other bin ~1e-7 of the
+        // mass, a std of ~7e-4 rad.
+        let mut l = vec![0f64; bins.yaw.n];
+        l[40] = 16.0;
+        let yaw = Var::from_vec(l, (1, bins.yaw.n), &dev).unwrap();
+        let one_row = |n: usize| Tensor::zeros((1, n), DType::F64, &dev).unwrap();
+        let logits = [
+            one_row(bins.lateral.n),
+            one_row(bins.forward.n),
+            yaw.as_tensor().clone(),
+        ];
+        let pen = volume_floor_penalty(&logits, &bins, 2.0, 1.0).unwrap();
+        // The std is far below 2 bins (0.02 rad): the hinge is log(0.02 / std) > 1.
+        assert!(pen.to_scalar::<f64>().unwrap() > 1.0);
+        let g_pen = pen.backward().unwrap();
+        let g_pen = g_pen.get(&yaw).unwrap().abs().unwrap().max_all().unwrap();
+        let v = Tensor::from_vec(bins.yaw.values(), (1, bins.yaw.n), &dev)
+            .unwrap()
+            .to_dtype(DType::F64)
+            .unwrap();
+        let e = lm_expectation(yaw.as_tensor(), &v).unwrap().sum_all().unwrap();
+        let g_e = e.backward().unwrap();
+        let g_e = g_e.get(&yaw).unwrap().abs().unwrap().max_all().unwrap();
+        let (g_pen, g_e) = (
+            g_pen.to_scalar::<f64>().unwrap(),
+            g_e.to_scalar::<f64>().unwrap(),
+        );
+        assert!(g_pen > 0.1, "floor gradient {g_pen}");
+        assert!(g_e < 1e-4, "expectation gradient {g_e}");
     }
 }

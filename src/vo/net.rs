@@ -348,6 +348,35 @@ impl CpNet {
     }
 }
 
+impl PoseOutput {
+    /// The standard deviation of each LM probability volume, per row: (lateral m, forward m,
+    /// yaw rad). None for the regression head. A volume settled on a few bins moves its
+    /// expectation slowly (d E / d logit_k = p_k (v_k - E)), so this says how freely it can learn.
+    pub fn volume_std(&self, bins: &BinSet) -> Result<Option<Vec<[f32; 3]>>> {
+        let Some(logits) = &self.logits else {
+            return Ok(None);
+        };
+        let mut cols = Vec::with_capacity(3);
+        for (lg, b) in logits.iter().zip([&bins.lateral, &bins.forward, &bins.yaw]) {
+            let lg = lg.to_dtype(candle_core::DType::F64)?;
+            let v = Tensor::from_vec(
+                b.values().iter().map(|&x| x as f64).collect::<Vec<_>>(),
+                (1, b.n),
+                lg.device(),
+            )?;
+            let p = candle_nn::ops::softmax(&lg, D::Minus1)?;
+            let e = p.broadcast_mul(&v)?.sum_keepdim(1)?;
+            let var = p.broadcast_mul(&v.broadcast_sub(&e)?.sqr()?)?.sum(1)?;
+            cols.push(var.sqrt()?.to_vec1::<f64>()?);
+        }
+        Ok(Some(
+            (0..cols[0].len())
+                .map(|i| [cols[0][i] as f32, cols[1][i] as f32, cols[2][i] as f32])
+                .collect(),
+        ))
+    }
+}
+
 /// The LM expectation: softmax over the bins of `logits` (B, N) weighted by `values` (1, N).
 pub fn lm_expectation(logits: &Tensor, values: &Tensor) -> Result<Tensor> {
     ops::softmax_expectation(logits, values)

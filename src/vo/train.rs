@@ -10,7 +10,7 @@
 use super::config::{Supervision, VoConfig};
 use super::data::{make_batch, Batch, VoData};
 use super::geometry::{MotionBatch, PixelRays};
-use super::loss::{cue_pyramid, reprojection_loss, LossConfig, Source};
+use super::loss::{cue_pyramid, reprojection_loss, volume_floor_penalty, LossConfig, Source};
 use super::net::{CpNet, NetConfig};
 use super::optim::Optimizer;
 use crate::dataset::format::write_atomic;
@@ -130,7 +130,23 @@ pub fn step_loss(
                 });
             }
             let loss = (total.expect("at least one level") / mid.len() as f64)?;
+            // The logged loss is the reprojection loss alone, comparable across runs with and
+            // without the volume floor.
             stats.loss = loss.to_dtype(DType::F32)?.to_scalar::<f32>()?;
+            let loss = match &out.logits {
+                Some(logits)
+                    if loss_cfg.volume_std_weight > 0.0 && loss_cfg.volume_std_floor_bins > 0.0 =>
+                {
+                    let floor = volume_floor_penalty(
+                        logits,
+                        &net.cfg.bins,
+                        loss_cfg.volume_std_floor_bins,
+                        loss_cfg.volume_std_weight,
+                    )?;
+                    (loss + floor)?
+                }
+                _ => loss,
+            };
             Ok((loss, stats))
         }
         Supervision::SupervisedBaseline => {
