@@ -1,10 +1,11 @@
 //! CPU fast path for 2-D convolution (NCHW input, OIHW weights): im2col + `gemm` matmul for the
 //! forward pass and for both gradients, wrapped as candle custom ops so autograd keeps working.
 
+use super::eltwise::{dispatch, Kernel, Real};
 use super::im2col::{
     self, col2im, col2im_ld, im2col_ld, inner_par, matmul, split_over_batch, threads, Elem, Geom,
 };
-use candle_core::{bail, CpuStorage, CustomOp2, Layout, Result, Shape, Tensor};
+use candle_core::{CpuStorage, CustomOp2, Layout, Result, Shape, Tensor};
 use gemm::Parallelism;
 use rayon::prelude::*;
 use std::cell::Cell;
@@ -347,42 +348,30 @@ pub(crate) fn grad_weight<T: Elem>(g: &Geom, x: &[T], dy: &[T]) -> Vec<T> {
     dw
 }
 
-/// The contiguous data behind a layout; the public entry makes its inputs contiguous, so anything
-/// else is a caller bug inside this module.
-fn data<'a, T: Elem>(s: &'a [T], l: &Layout, what: &str) -> Result<&'a [T]> {
-    match l.contiguous_offsets() {
-        Some((a, b)) => Ok(&s[a..b]),
-        None => bail!("fast conv2d: {what} is not contiguous"),
-    }
-}
-
-/// Runs `f` on the two inputs' f32 or f64 data; other dtypes never reach here (see `ops::conv2d`).
-fn with_data(
-    name: &str,
-    (s1, l1): (&CpuStorage, &Layout),
-    (s2, l2): (&CpuStorage, &Layout),
-    f32_fn: impl FnOnce(&[f32], &[f32]) -> Vec<f32>,
-    f64_fn: impl FnOnce(&[f64], &[f64]) -> Vec<f64>,
-) -> Result<CpuStorage> {
-    match (s1, s2) {
-        (CpuStorage::F32(a), CpuStorage::F32(b)) => Ok(CpuStorage::F32(f32_fn(
-            data(a, l1, name)?,
-            data(b, l2, name)?,
-        ))),
-        (CpuStorage::F64(a), CpuStorage::F64(b)) => Ok(CpuStorage::F64(f64_fn(
-            data(a, l1, name)?,
-            data(b, l2, name)?,
-        ))),
-        _ => bail!("{name}: only f32 or f64 inputs of one dtype are supported"),
-    }
-}
-
 /// conv2d(x, w) as a custom op whose backward is two more fast ops.
 pub(crate) struct Conv2dOp(pub Geom);
 /// grad_x from (dY, W); no backward of its own (no second-order training here).
 struct Conv2dGradInput(Geom);
 /// grad_w from (x, dY); no backward of its own.
 struct Conv2dGradWeight(Geom);
+
+impl Kernel<2> for Conv2dOp {
+    fn run<T: Real>(&self, [x, w]: [&[T]; 2]) -> Vec<T> {
+        forward(&self.0, x, w)
+    }
+}
+
+impl Kernel<2> for Conv2dGradInput {
+    fn run<T: Real>(&self, [dy, w]: [&[T]; 2]) -> Vec<T> {
+        grad_input(&self.0, dy, w)
+    }
+}
+
+impl Kernel<2> for Conv2dGradWeight {
+    fn run<T: Real>(&self, [x, dy]: [&[T]; 2]) -> Vec<T> {
+        grad_weight(&self.0, x, dy)
+    }
+}
 
 impl CustomOp2 for Conv2dOp {
     fn name(&self) -> &'static str {
@@ -396,13 +385,7 @@ impl CustomOp2 for Conv2dOp {
         l2: &Layout,
     ) -> Result<(CpuStorage, Shape)> {
         let g = self.0;
-        let out = with_data(
-            self.name(),
-            (s1, l1),
-            (s2, l2),
-            |x, w| forward(&g, x, w),
-            |x, w| forward(&g, x, w),
-        )?;
+        let out = dispatch(self.name(), [(s1, l1), (s2, l2)], self)?;
         Ok((out, Shape::from((g.n, g.o, g.oh, g.ow))))
     }
     fn bwd(
@@ -441,13 +424,7 @@ impl CustomOp2 for Conv2dGradInput {
         l2: &Layout,
     ) -> Result<(CpuStorage, Shape)> {
         let g = self.0;
-        let out = with_data(
-            self.name(),
-            (s1, l1),
-            (s2, l2),
-            |dy, w| grad_input(&g, dy, w),
-            |dy, w| grad_input(&g, dy, w),
-        )?;
+        let out = dispatch(self.name(), [(s1, l1), (s2, l2)], self)?;
         Ok((out, Shape::from((g.n, g.c, g.h, g.w))))
     }
 }
@@ -464,13 +441,7 @@ impl CustomOp2 for Conv2dGradWeight {
         l2: &Layout,
     ) -> Result<(CpuStorage, Shape)> {
         let g = self.0;
-        let out = with_data(
-            self.name(),
-            (s1, l1),
-            (s2, l2),
-            |x, dy| grad_weight(&g, x, dy),
-            |x, dy| grad_weight(&g, x, dy),
-        )?;
+        let out = dispatch(self.name(), [(s1, l1), (s2, l2)], self)?;
         Ok((out, Shape::from((g.o, g.c, g.kh, g.kw))))
     }
 }

@@ -21,6 +21,10 @@ pub(crate) trait Real:
     fn to_f64(self) -> f64;
     fn from_f64(v: f64) -> Self;
     fn nan(self) -> bool;
+    fn floor(self) -> Self;
+    /// Rounds toward zero; far-off values saturate (the warp's coordinates, outside the image
+    /// either way).
+    fn to_isize(self) -> isize;
     /// The whole buffer when the storage holds this type.
     fn buffer(s: &CpuStorage) -> Option<&[Self]>;
     fn storage(v: Vec<Self>) -> CpuStorage;
@@ -39,6 +43,14 @@ impl Real for f32 {
     #[inline(always)]
     fn nan(self) -> bool {
         self.is_nan()
+    }
+    #[inline(always)]
+    fn floor(self) -> f32 {
+        f32::floor(self)
+    }
+    #[inline(always)]
+    fn to_isize(self) -> isize {
+        self.clamp(-1e9, 1e9) as isize
     }
     fn buffer(s: &CpuStorage) -> Option<&[f32]> {
         match s {
@@ -64,6 +76,14 @@ impl Real for f64 {
     #[inline(always)]
     fn nan(self) -> bool {
         self.is_nan()
+    }
+    #[inline(always)]
+    fn floor(self) -> f64 {
+        f64::floor(self)
+    }
+    #[inline(always)]
+    fn to_isize(self) -> isize {
+        self.clamp(-1e9, 1e9) as isize
     }
     fn buffer(s: &CpuStorage) -> Option<&[f64]> {
         match s {
@@ -165,12 +185,12 @@ pub(crate) struct AddRelu;
 /// (y, dy) -> dy where y > 0, else 0: the relu gradient read off the relu's output.
 struct ReluMask;
 
-fn binary(
+/// Checks that the two inputs of an elementwise op share a shape, then runs `k` on them.
+fn binary<K: Kernel<2>>(
     name: &str,
     (s1, l1): (&CpuStorage, &Layout),
     (s2, l2): (&CpuStorage, &Layout),
-    f32_fn: impl Fn(f32, f32) -> f32 + Sync,
-    f64_fn: impl Fn(f64, f64) -> f64 + Sync,
+    k: &K,
 ) -> Result<(CpuStorage, Shape)> {
     if l1.shape() != l2.shape() {
         bail!(
@@ -179,12 +199,19 @@ fn binary(
             l2.shape()
         );
     }
-    let out = if is_f64(name, s1)? {
-        f64::storage(zip_map(input(name, s1, l1)?, input(name, s2, l2)?, f64_fn))
-    } else {
-        f32::storage(zip_map(input(name, s1, l1)?, input(name, s2, l2)?, f32_fn))
-    };
-    Ok((out, l1.shape().clone()))
+    Ok((dispatch(name, [(s1, l1), (s2, l2)], k)?, l1.shape().clone()))
+}
+
+impl Kernel<2> for AddRelu {
+    fn run<T: Real>(&self, [a, b]: [&[T]; 2]) -> Vec<T> {
+        zip_map(a, b, |a, b| relu(a + b))
+    }
+}
+
+impl Kernel<2> for ReluMask {
+    fn run<T: Real>(&self, [y, d]: [&[T]; 2]) -> Vec<T> {
+        zip_map(y, d, |y, d| if y > T::ZERO { d } else { T::ZERO })
+    }
 }
 
 impl CustomOp2 for AddRelu {
@@ -198,13 +225,7 @@ impl CustomOp2 for AddRelu {
         s2: &CpuStorage,
         l2: &Layout,
     ) -> Result<(CpuStorage, Shape)> {
-        binary(
-            self.name(),
-            (s1, l1),
-            (s2, l2),
-            |a, b| relu(a + b),
-            |a, b| relu(a + b),
-        )
+        binary(self.name(), (s1, l1), (s2, l2), self)
     }
     fn bwd(
         &self,
@@ -229,13 +250,7 @@ impl CustomOp2 for ReluMask {
         s2: &CpuStorage,
         l2: &Layout,
     ) -> Result<(CpuStorage, Shape)> {
-        binary(
-            self.name(),
-            (s1, l1),
-            (s2, l2),
-            |y, d| if y > 0.0 { d } else { 0.0 },
-            |y, d| if y > 0.0 { d } else { 0.0 },
-        )
+        binary(self.name(), (s1, l1), (s2, l2), self)
     }
 }
 

@@ -3,7 +3,7 @@
 //! two passes (mean, then centred variance) and the block is normalised in one more pass. The
 //! backward pass recomputes the statistics and gives the gradients of x, gamma and beta in one op.
 
-use super::eltwise::{fast_ok, input, is_f64, min_blocks, relu, Real};
+use super::eltwise::{dispatch, fast_ok, min_blocks, relu, Kernel, Real};
 use candle_core::{bail, CpuStorage, CustomOp3, DType, Layout, Result, Shape, Tensor};
 use rayon::prelude::*;
 
@@ -209,6 +209,18 @@ struct GroupNormBwd {
     gamma: Vec<f64>,
 }
 
+impl Kernel<3> for GroupNormOp {
+    fn run<T: Real>(&self, [x, gamma, beta]: [&[T]; 3]) -> Vec<T> {
+        forward(&self.0, x, gamma, beta)
+    }
+}
+
+impl Kernel<3> for GroupNormBwd {
+    fn run<T: Real>(&self, [x, y, dy]: [&[T]; 3]) -> Vec<T> {
+        backward(&self.g, &self.gamma, x, y, dy)
+    }
+}
+
 impl CustomOp3 for GroupNormOp {
     fn name(&self) -> &'static str {
         "fast-group-norm"
@@ -229,21 +241,7 @@ impl CustomOp3 for GroupNormOp {
         {
             bail!("{name}: shapes do not match the geometry {g:?}");
         }
-        let out = if is_f64(name, s1)? {
-            f64::storage(forward(
-                g,
-                input(name, s1, l1)?,
-                input(name, s2, l2)?,
-                input(name, s3, l3)?,
-            ))
-        } else {
-            f32::storage(forward(
-                g,
-                input(name, s1, l1)?,
-                input(name, s2, l2)?,
-                input(name, s3, l3)?,
-            ))
-        };
+        let out = dispatch(name, [(s1, l1), (s2, l2), (s3, l3)], self)?;
         Ok((out, l1.shape().clone()))
     }
     fn bwd(
@@ -286,24 +284,7 @@ impl CustomOp3 for GroupNormBwd {
         if [l1, l2, l3].iter().any(|l| l.shape().elem_count() != len) {
             bail!("{name}: shapes do not match the geometry {g:?}");
         }
-        let gam = &self.gamma;
-        let out = if is_f64(name, s1)? {
-            f64::storage(backward(
-                g,
-                gam,
-                input(name, s1, l1)?,
-                input(name, s2, l2)?,
-                input(name, s3, l3)?,
-            ))
-        } else {
-            f32::storage(backward(
-                g,
-                gam,
-                input(name, s1, l1)?,
-                input(name, s2, l2)?,
-                input(name, s3, l3)?,
-            ))
-        };
+        let out = dispatch(name, [(s1, l1), (s2, l2), (s3, l3)], self)?;
         Ok((out, Shape::from(len + 2 * g.c)))
     }
 }

@@ -8,6 +8,7 @@ mod cue_l1;
 mod eltwise;
 mod group_norm;
 mod im2col;
+mod lstm;
 #[cfg(test)]
 mod norm_pool_tests;
 mod pool;
@@ -19,6 +20,7 @@ mod warp;
 
 pub use conv2d::{set_conv_strategy, ConvStrategy, AUTO_MIN_PIXELS};
 pub use cue_l1::{cue_l1_fast, cue_l1_plain, CueL1};
+pub use lstm::{lstm_pointwise_fast, lstm_pointwise_plain};
 pub use softmax::{softmax_expectation, softmax_expectation_fast, softmax_expectation_plain};
 pub use ssim::{ssim_dissimilarity_fast, ssim_dissimilarity_plain};
 pub use warp::{bilinear_sample, bilinear_sample_fast, bilinear_sample_plain, inside_mask};
@@ -268,4 +270,24 @@ pub fn add_relu_plain(a: &Tensor, b: &Tensor) -> Result<Tensor> {
 /// apply (shapes differ, other dtypes or devices).
 pub fn add_relu_fast(a: &Tensor, b: &Tensor) -> Result<Tensor> {
     eltwise::add_relu_fast(a, b)
+}
+
+/// One step of an LSTM cell, as torch's `LSTMCell`: gates = x w_ih^T + h w_hh^T + bias in the
+/// order [i, f, g, o], then c' = sigmoid(f) c + sigmoid(i) tanh(g) and h' = sigmoid(o) tanh(c').
+/// `x` (B, I), `h` and `c` (B, H), `w_ih` (4H, I), `w_hh` (4H, H), `bias` (4H) (torch's b_ih +
+/// b_hh). Returns (h', c'). The matmuls are candle's; the pointwise part is fused when
+/// `fast_ops()` is on.
+pub fn lstm_cell(
+    x: &Tensor,
+    (h, c): (&Tensor, &Tensor),
+    w_ih: &Tensor,
+    w_hh: &Tensor,
+    bias: &Tensor,
+) -> Result<(Tensor, Tensor)> {
+    let gates = (x.matmul(&w_ih.t()?)? + h.matmul(&w_hh.t()?)?)?.broadcast_add(bias)?;
+    if fast_ops() {
+        lstm_pointwise_fast(&gates, c)
+    } else {
+        lstm_pointwise_plain(&gates, c)
+    }
 }

@@ -6,7 +6,7 @@
 //! two agree only on inputs without ties inside a window. A NaN in a window is the window's
 //! maximum (it propagates, as in torch).
 
-use super::eltwise::{fast_ok, input, is_f64, min_blocks, Real};
+use super::eltwise::{dispatch, fast_ok, min_blocks, Kernel, Real};
 use candle_core::{bail, CpuStorage, CustomOp1, CustomOp2, Layout, Result, Shape, Tensor};
 use rayon::prelude::*;
 
@@ -132,6 +132,18 @@ struct MaxPoolOp(PoolGeom);
 /// (x, dy) -> dx; no backward of its own.
 struct MaxPoolBwd(PoolGeom);
 
+impl Kernel<1> for MaxPoolOp {
+    fn run<T: Real>(&self, [x]: [&[T]; 1]) -> Vec<T> {
+        forward(&self.0, x)
+    }
+}
+
+impl Kernel<2> for MaxPoolBwd {
+    fn run<T: Real>(&self, [x, dy]: [&[T]; 2]) -> Vec<T> {
+        backward(&self.0, x, dy)
+    }
+}
+
 impl CustomOp1 for MaxPoolOp {
     fn name(&self) -> &'static str {
         "fast-max-pool2d"
@@ -141,11 +153,7 @@ impl CustomOp1 for MaxPoolOp {
         if l.shape().elem_count() != g.n * g.c * g.h * g.w {
             bail!("{name}: shape does not match the geometry {g:?}");
         }
-        let out = if is_f64(name, s)? {
-            f64::storage(forward(g, input(name, s, l)?))
-        } else {
-            f32::storage(forward(g, input(name, s, l)?))
-        };
+        let out = dispatch(name, [(s, l)], self)?;
         Ok((out, Shape::from((g.n, g.c, g.oh, g.ow))))
     }
     fn bwd(&self, x: &Tensor, _res: &Tensor, dy: &Tensor) -> Result<Option<Tensor>> {
@@ -173,11 +181,7 @@ impl CustomOp2 for MaxPoolBwd {
         {
             bail!("{name}: shapes do not match the geometry {g:?}");
         }
-        let out = if is_f64(name, s1)? {
-            f64::storage(backward(g, input(name, s1, l1)?, input(name, s2, l2)?))
-        } else {
-            f32::storage(backward(g, input(name, s1, l1)?, input(name, s2, l2)?))
-        };
+        let out = dispatch(name, [(s1, l1), (s2, l2)], self)?;
         Ok((out, l1.shape().clone()))
     }
 }

@@ -5,7 +5,8 @@
 //! A tap outside the image reads 0 (zero padding, like `grid_sample(align_corners=True,
 //! padding_mode="zeros")`).
 
-use candle_core::{bail, CpuStorage, CustomOp3, DType, Layout, Result, Shape, Tensor};
+use super::eltwise::{dispatch, Kernel, Real};
+use candle_core::{CpuStorage, CustomOp3, DType, Layout, Result, Shape, Tensor};
 use rayon::prelude::*;
 
 /// Samples `src` (B, C, H, W) at `u`, `v` (B, N each): the result is (B, C, N).
@@ -90,40 +91,6 @@ pub fn bilinear_sample_fast(src: &Tensor, u: &Tensor, v: &Tensor) -> Result<Tens
     src.contiguous()?
         .apply_op3(&u.contiguous()?, &v.contiguous()?, SampleOp)
 }
-
-/// The float types of the kernels.
-trait Real:
-    Copy
-    + Send
-    + Sync
-    + PartialOrd
-    + std::ops::Add<Output = Self>
-    + std::ops::Sub<Output = Self>
-    + std::ops::Mul<Output = Self>
-    + std::ops::AddAssign
-{
-    const ZERO: Self;
-    const ONE: Self;
-    fn floor(self) -> Self;
-    fn to_isize(self) -> isize;
-}
-macro_rules! real {
-    ($t:ty) => {
-        impl Real for $t {
-            const ZERO: $t = 0.0;
-            const ONE: $t = 1.0;
-            fn floor(self) -> $t {
-                <$t>::floor(self)
-            }
-            fn to_isize(self) -> isize {
-                // Far-off coordinates saturate; they are outside the image either way.
-                self.clamp(-1e9, 1e9) as isize
-            }
-        }
-    };
-}
-real!(f32);
-real!(f64);
 
 /// The four taps of one coordinate: flat index (None when outside) and weight.
 #[inline]
@@ -214,10 +181,24 @@ fn bwd<T: Real>(
     (dsrc, du, dv)
 }
 
-fn slice<'a, T>(s: &'a [T], l: &Layout) -> Result<&'a [T]> {
-    match l.contiguous_offsets() {
-        Some((a, b)) => Ok(&s[a..b]),
-        None => bail!("fast bilinear sample: input not contiguous"),
+/// The kernels for `dispatch`: the source's (B, C, H, W); the backward's also B * N.
+struct FwdKernel((usize, usize, usize, usize));
+struct BwdKernel((usize, usize, usize, usize), usize);
+
+impl Kernel<3> for FwdKernel {
+    fn run<T: Real>(&self, [s, u, v]: [&[T]; 3]) -> Vec<T> {
+        fwd(s, u, v, self.0)
+    }
+}
+
+impl Kernel<3> for BwdKernel {
+    /// `uv` is u then v, each (B, N); the result is src's gradient, then u's, then v's.
+    fn run<T: Real>(&self, [s, uv, g]: [&[T]; 3]) -> Vec<T> {
+        let (u, v) = uv.split_at(self.1);
+        let (mut out, du, dv) = bwd(s, u, v, g, self.0);
+        out.extend(du);
+        out.extend(dv);
+        out
     }
 }
 
@@ -241,16 +222,11 @@ impl CustomOp3 for SampleOp {
     ) -> Result<(CpuStorage, Shape)> {
         let (b, c, h, w) = l1.shape().dims4()?;
         let n = l2.shape().dims2()?.1;
-        let out =
-            match (s1, s2, s3) {
-                (CpuStorage::F32(s), CpuStorage::F32(u), CpuStorage::F32(v)) => CpuStorage::F32(
-                    fwd(slice(s, l1)?, slice(u, l2)?, slice(v, l3)?, (b, c, h, w)),
-                ),
-                (CpuStorage::F64(s), CpuStorage::F64(u), CpuStorage::F64(v)) => CpuStorage::F64(
-                    fwd(slice(s, l1)?, slice(u, l2)?, slice(v, l3)?, (b, c, h, w)),
-                ),
-                _ => bail!("fast bilinear sample: f32 or f64 inputs of one dtype only"),
-            };
+        let out = dispatch(
+            self.name(),
+            [(s1, l1), (s2, l2), (s3, l3)],
+            &FwdKernel((b, c, h, w)),
+        )?;
         Ok((out, Shape::from((b, c, n))))
     }
     fn bwd(
@@ -289,25 +265,11 @@ impl CustomOp3 for SampleGrad {
     ) -> Result<(CpuStorage, Shape)> {
         let dims = l1.shape().dims4()?;
         let (_, b, n) = l2.shape().dims3()?;
-        fn pack<T>((a, b, c): (Vec<T>, Vec<T>, Vec<T>)) -> Vec<T> {
-            let mut v = a;
-            v.extend(b);
-            v.extend(c);
-            v
-        }
-        let out = match (s1, s2, s3) {
-            (CpuStorage::F32(s), CpuStorage::F32(uv), CpuStorage::F32(g)) => {
-                let uv = slice(uv, l2)?;
-                let (u, v) = uv.split_at(b * n);
-                CpuStorage::F32(pack(bwd(slice(s, l1)?, u, v, slice(g, l3)?, dims)))
-            }
-            (CpuStorage::F64(s), CpuStorage::F64(uv), CpuStorage::F64(g)) => {
-                let uv = slice(uv, l2)?;
-                let (u, v) = uv.split_at(b * n);
-                CpuStorage::F64(pack(bwd(slice(s, l1)?, u, v, slice(g, l3)?, dims)))
-            }
-            _ => bail!("fast bilinear sample: f32 or f64 inputs of one dtype only"),
-        };
+        let out = dispatch(
+            self.name(),
+            [(s1, l1), (s2, l2), (s3, l3)],
+            &BwdKernel(dims, b * n),
+        )?;
         let (_, c, h, w) = dims;
         Ok((out, Shape::from(b * c * h * w + 2 * b * n)))
     }

@@ -269,8 +269,7 @@ pub fn evaluate(
     let mut net_est = Vec::with_capacity(pairs.len());
     let mut spreads: Vec<[f32; 3]> = Vec::new();
     for chunk in pairs.chunks(256) {
-        let (p, sp) =
-            predict_pairs_with_spread(net, data, chunk, opts.batch, cfg.loss.edge_sigma)?;
+        let (p, sp) = predict_pairs_with_spread(net, data, chunk, opts.batch, cfg.loss.edge_sigma)?;
         spreads.extend(sp.unwrap_or_default());
         let r = refine_pairs(
             data,

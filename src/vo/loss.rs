@@ -317,7 +317,10 @@ mod tests {
             .unwrap()
             .to_dtype(DType::F64)
             .unwrap();
-        let e = lm_expectation(yaw.as_tensor(), &v).unwrap().sum_all().unwrap();
+        let e = lm_expectation(yaw.as_tensor(), &v)
+            .unwrap()
+            .sum_all()
+            .unwrap();
         let g_e = e.backward().unwrap();
         let g_e = g_e.get(&yaw).unwrap().abs().unwrap().max_all().unwrap();
         let (g_pen, g_e) = (

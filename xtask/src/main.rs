@@ -25,7 +25,7 @@ enum Cmd {
         #[arg(long, default_value_t = 0)]
         refine: usize,
     },
-    /// Benchmarks: `render`, `conv2d`, `train-step`.
+    /// Benchmarks: `render`, `conv2d`, `train-step`, `lstm`.
     Bench {
         name: String,
         /// train-step: frame size (square).
@@ -53,6 +53,12 @@ enum Cmd {
         /// train-step: the fast convolution's layout, auto, per-image or batched.
         #[arg(long, default_value = "auto")]
         conv: String,
+        /// lstm: hidden size (the AIM's is 256).
+        #[arg(long, default_value_t = 256)]
+        hidden: usize,
+        /// lstm: steps unrolled before one backward.
+        #[arg(long, default_value_t = 64)]
+        unroll: usize,
     },
 }
 
@@ -69,9 +75,12 @@ fn main() -> Result<()> {
             seconds,
             detail,
             conv,
+            hidden,
+            unroll,
         } => match name.as_str() {
             "render" => bench_render(&scene, seconds, detail),
             "conv2d" => bench_conv2d(seconds),
+            "lstm" => bench_lstm(batch, hidden, unroll, seconds),
             "train-step" => {
                 uvonav::ops::set_conv_strategy(match conv.as_str() {
                     "auto" => uvonav::ops::ConvStrategy::Auto,
@@ -81,7 +90,7 @@ fn main() -> Result<()> {
                 });
                 train_step::bench(res, width, batch, plain, seconds, detail)
             }
-            other => bail!("unknown benchmark '{other}' (known: render, conv2d, train-step)"),
+            other => bail!("unknown benchmark '{other}' (known: render, conv2d, train-step, lstm)"),
         },
     }
 }
@@ -215,6 +224,66 @@ fn bench_conv2d(seconds: f64) -> Result<()> {
         rows[0].0 / rows[1].0,
         rows[0].1 / rows[1].1
     );
+    Ok(())
+}
+
+/// The AIM's recurrence: an LSTM cell (input 48 = action and collision embeddings) unrolled over
+/// `unroll` steps, then backward through all of them; plain candle against the fused cell.
+/// `xtask/peers/lstm_torch.py` times the same in PyTorch (torch.nn.LSTMCell).
+fn bench_lstm(batch: usize, hidden: usize, unroll: usize, seconds: f64) -> Result<()> {
+    use candle_core::{Device, Tensor, Var};
+    let dev = Device::Cpu;
+    let input = 48;
+    let xs: Vec<Tensor> = (0..unroll)
+        .map(|_| Tensor::randn(0f32, 1.0, (batch, input), &dev))
+        .collect::<candle_core::Result<_>>()?;
+    let k = 1.0 / (hidden as f32).sqrt();
+    let w_ih = Var::from_tensor(&Tensor::rand(-k, k, (4 * hidden, input), &dev)?)?;
+    let w_hh = Var::from_tensor(&Tensor::rand(-k, k, (4 * hidden, hidden), &dev)?)?;
+    let bias = Var::from_tensor(&Tensor::rand(-k, k, 4 * hidden, &dev)?)?;
+    let step = || -> Result<()> {
+        let mut h = Tensor::zeros((batch, hidden), candle_core::DType::F32, &dev)?;
+        let mut c = h.clone();
+        let mut loss: Option<Tensor> = None;
+        for x in &xs {
+            (h, c) = uvonav::ops::lstm_cell(
+                x,
+                (&h, &c),
+                w_ih.as_tensor(),
+                w_hh.as_tensor(),
+                bias.as_tensor(),
+            )?;
+            let l = h.sqr()?.mean_all()?;
+            loss = Some(match loss {
+                None => l,
+                Some(t) => (t + l)?,
+            });
+        }
+        loss.expect("unroll >= 1").backward()?;
+        Ok(())
+    };
+    let mut rates = Vec::new();
+    for (name, fast) in [("plain candle", false), ("uvonav fast", true)] {
+        uvonav::ops::set_fast_ops(fast);
+        step()?; // warm-up
+        let mut v = Vec::new();
+        let t0 = Instant::now();
+        while v.len() < 3 || (t0.elapsed().as_secs_f64() < seconds && v.len() < 200) {
+            let t = Instant::now();
+            step()?;
+            v.push(t.elapsed().as_secs_f64());
+        }
+        v.sort_by(|a, b| a.total_cmp(b));
+        let med = v[v.len() / 2];
+        let per_s = (batch * unroll) as f64 / med;
+        println!(
+            "lstm batch={batch} hidden={hidden} unroll={unroll} {name}: {:.2} ms per unroll (forward+backward), {per_s:.0} cell-steps/s",
+            med * 1e3
+        );
+        rates.push(per_s);
+    }
+    uvonav::ops::set_fast_ops(true);
+    println!("fast / plain: {:.2}x", rates[1] / rates[0]);
     Ok(())
 }
 
