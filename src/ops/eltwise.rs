@@ -22,6 +22,9 @@ pub(crate) trait Real:
     fn from_f64(v: f64) -> Self;
     fn nan(self) -> bool;
     fn floor(self) -> Self;
+    fn tanh(self) -> Self;
+    /// 1 / (1 + e^-x).
+    fn sigmoid(self) -> Self;
     /// Rounds toward zero; far-off values saturate (the warp's coordinates, outside the image
     /// either way).
     fn to_isize(self) -> isize;
@@ -47,6 +50,14 @@ impl Real for f32 {
     #[inline(always)]
     fn floor(self) -> f32 {
         f32::floor(self)
+    }
+    #[inline(always)]
+    fn tanh(self) -> f32 {
+        f32::tanh(self)
+    }
+    #[inline(always)]
+    fn sigmoid(self) -> f32 {
+        1.0 / (1.0 + (-self).exp())
     }
     #[inline(always)]
     fn to_isize(self) -> isize {
@@ -80,6 +91,14 @@ impl Real for f64 {
     #[inline(always)]
     fn floor(self) -> f64 {
         f64::floor(self)
+    }
+    #[inline(always)]
+    fn tanh(self) -> f64 {
+        f64::tanh(self)
+    }
+    #[inline(always)]
+    fn sigmoid(self) -> f64 {
+        1.0 / (1.0 + (-self).exp())
     }
     #[inline(always)]
     fn to_isize(self) -> isize {

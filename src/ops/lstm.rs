@@ -6,7 +6,9 @@
 //! about fifteen elementwise ops forward and twice that backward, each one pass over (B, H).
 
 use super::eltwise::{dispatch, fast_ok, min_blocks, Kernel, Real};
+use super::im2col::{matmul, threads};
 use candle_core::{bail, CpuStorage, CustomOp2, CustomOp3, Layout, Result, Shape, Tensor};
+use gemm::Parallelism;
 use rayon::prelude::*;
 
 /// Checks (gates (B, 4H), c_prev (B, H)) and returns H.
@@ -166,6 +168,291 @@ impl CustomOp3 for PointwiseGrad {
     }
 }
 
+/// Checks (xproj (T, B, 4H), w_hh (4H, H), h0 and c0 (B, H)) and returns (T, B, H).
+fn seq_dims(
+    xproj: &Tensor,
+    w_hh: &Tensor,
+    h0: &Tensor,
+    c0: &Tensor,
+) -> Result<(usize, usize, usize)> {
+    let (t, b, g) = xproj.dims3()?;
+    let (gw, h) = w_hh.dims2()?;
+    if g != 4 * h || gw != g || h0.dims() != [b, h] || c0.dims() != [b, h] || t == 0 {
+        bail!(
+            "lstm sequence: shapes xproj {:?}, w_hh {:?}, h0 {:?}, c0 {:?} do not match (T >= 1, B, 4H), (4H, H), (B, H), (B, H)",
+            xproj.dims(),
+            w_hh.dims(),
+            h0.dims(),
+            c0.dims()
+        );
+    }
+    Ok((t, b, h))
+}
+
+/// The plain candle composition: one `lstm_pointwise_plain` per step. Returns (hs, cs), each
+/// (T, B, H): the hidden and cell state after every step.
+pub fn lstm_sequence_plain(
+    xproj: &Tensor,
+    (h0, c0): (&Tensor, &Tensor),
+    w_hh: &Tensor,
+) -> Result<(Tensor, Tensor)> {
+    let (t, _, _) = seq_dims(xproj, w_hh, h0, c0)?;
+    let (mut h, mut c) = (h0.clone(), c0.clone());
+    let (mut hs, mut cs) = (Vec::with_capacity(t), Vec::with_capacity(t));
+    for k in 0..t {
+        let gates = (xproj.get(k)? + h.matmul(&w_hh.t()?)?)?;
+        (h, c) = lstm_pointwise_plain(&gates, &c)?;
+        hs.push(h.clone());
+        cs.push(c.clone());
+    }
+    Ok((Tensor::stack(&hs, 0)?, Tensor::stack(&cs, 0)?))
+}
+
+/// The whole recurrence as one op (forward over all steps, then backpropagation through time in
+/// one backward): per step one (B x H) x (H x 4H) product and the fused pointwise part; the
+/// weight gradient is ONE product over all T x B rows instead of T small ones summed.
+pub fn lstm_sequence_fast(
+    xproj: &Tensor,
+    (h0, c0): (&Tensor, &Tensor),
+    w_hh: &Tensor,
+) -> Result<(Tensor, Tensor)> {
+    let (_, _, h) = seq_dims(xproj, w_hh, h0, c0)?;
+    if !fast_ok(&[xproj, w_hh, h0, c0]) {
+        return lstm_sequence_plain(xproj, (h0, c0), w_hh);
+    }
+    let state0 = Tensor::cat(&[h0, c0], 1)?;
+    let out = xproj
+        .contiguous()?
+        .apply_op3(&w_hh.contiguous()?, &state0, Sequence)?;
+    Ok((out.narrow(2, 0, h)?, out.narrow(2, h, h)?))
+}
+
+/// Values per step and row in the sequence op's output: [h | c | i f g o | tanh(c)], each H.
+const SEQ_ROW: usize = 7;
+
+/// (xproj (T, B, 4H), w_hh (4H, H), [h0 | c0] (B, 2H)) -> (T, B, 7H): per step and row
+/// [h | c | the four gates' activations | tanh(c)], the last five kept for the backward.
+struct Sequence;
+/// (the forward's output, its gradient, w_hh) -> flat [d xproj | d w_hh | d [h0 | c0]]; the
+/// initial state rides along. No backward of its own.
+struct SequenceGrad {
+    state0: Vec<f64>,
+    dims: (usize, usize, usize),
+}
+
+/// The forward kernel for `dispatch`: (T, B, H).
+struct SequenceFwd((usize, usize, usize));
+
+impl Kernel<3> for SequenceFwd {
+    fn run<T: Real>(&self, [xp, w, s0]: [&[T]; 3]) -> Vec<T> {
+        let (t, b, h) = self.0;
+        let (row, step) = (SEQ_ROW * h, b * SEQ_ROW * h);
+        let mut out = vec![T::ZERO; t * step];
+        for k in 0..t {
+            let (done, rest) = out.split_at_mut(k * step);
+            let cur = &mut rest[..step];
+            // The pre-activations: xproj, plus h_prev W_hh^T.
+            for r in 0..b {
+                cur[r * row + 2 * h..][..4 * h]
+                    .copy_from_slice(&xp[(k * b + r) * 4 * h..][..4 * h]);
+            }
+            let (prev, prev_rs): (&[T], usize) = if k == 0 {
+                (s0, 2 * h)
+            } else {
+                (&done[(k - 1) * step..], row)
+            };
+            matmul(
+                (b, 4 * h, h),
+                &mut cur[2 * h..],
+                (row, 1),
+                true,
+                prev,
+                (prev_rs, 1),
+                w,
+                (1, h),
+                Parallelism::Rayon(threads()),
+            );
+            // Activations in place of the pre-activations, then c, h and tanh(c): the backward
+            // needs no transcendental function.
+            cur.par_chunks_mut(row)
+                .enumerate()
+                .with_min_len(min_blocks(row))
+                .for_each(|(r, o)| {
+                    let (hc, rest) = o.split_at_mut(2 * h);
+                    let (gates, tc) = rest.split_at_mut(4 * h);
+                    for j in 0..h {
+                        let i = gates[j].sigmoid();
+                        let f = gates[h + j].sigmoid();
+                        let g = gates[2 * h + j].tanh();
+                        let og = gates[3 * h + j].sigmoid();
+                        let c = f * prev[r * prev_rs + h + j] + i * g;
+                        let t_c = c.tanh();
+                        (gates[j], gates[h + j], gates[2 * h + j], gates[3 * h + j]) =
+                            (i, f, g, og);
+                        tc[j] = t_c;
+                        hc[j] = og * t_c;
+                        hc[h + j] = c;
+                    }
+                });
+        }
+        out
+    }
+}
+
+impl Kernel<3> for SequenceGrad {
+    fn run<T: Real>(&self, [res, gr, w]: [&[T]; 3]) -> Vec<T> {
+        let (t, b, h) = self.dims;
+        let (row, step) = (SEQ_ROW * h, b * SEQ_ROW * h);
+        let s0: Vec<T> = self.state0.iter().map(|&v| T::from_f64(v)).collect();
+        let n_x = t * b * 4 * h;
+        let mut out = vec![T::ZERO; n_x + 4 * h * h + b * 2 * h];
+        let (dx, rest) = out.split_at_mut(n_x);
+        let (dw, ds0) = rest.split_at_mut(4 * h * h);
+        let mut dh_next = vec![T::ZERO; b * h];
+        let mut dc_next = vec![T::ZERO; b * h];
+        for k in (0..t).rev() {
+            let cur = &res[k * step..][..step];
+            let g = &gr[k * step..][..step];
+            let dg = &mut dx[k * b * 4 * h..][..b * 4 * h];
+            dg.par_chunks_mut(4 * h)
+                .zip(dc_next.par_chunks_mut(h))
+                .zip(dh_next.par_chunks(h))
+                .enumerate()
+                .with_min_len(min_blocks(row))
+                .for_each(|(r, ((dgr, dcn), dhn))| {
+                    let o = &cur[r * row..][..row];
+                    let gv = &g[r * row..][..row];
+                    let c_prev = if k == 0 {
+                        &s0[r * 2 * h + h..][..h]
+                    } else {
+                        &res[(k - 1) * step + r * row + h..][..h]
+                    };
+                    for j in 0..h {
+                        let (i, f, gg, og) =
+                            (o[2 * h + j], o[3 * h + j], o[4 * h + j], o[5 * h + j]);
+                        let tc = o[6 * h + j];
+                        let dh = gv[j] + dhn[j];
+                        let dc = gv[h + j] + dcn[j] + dh * og * (T::ONE - tc * tc);
+                        dgr[j] = dc * gg * i * (T::ONE - i);
+                        dgr[h + j] = dc * c_prev[j] * f * (T::ONE - f);
+                        dgr[2 * h + j] = dc * i * (T::ONE - gg * gg);
+                        dgr[3 * h + j] = dh * tc * og * (T::ONE - og);
+                        dcn[j] = dc * f;
+                    }
+                });
+            // d h_prev = d gates W_hh.
+            matmul(
+                (b, h, 4 * h),
+                &mut dh_next,
+                (h, 1),
+                false,
+                dg,
+                (4 * h, 1),
+                w,
+                (h, 1),
+                Parallelism::Rayon(threads()),
+            );
+        }
+        // d W_hh = sum over steps and rows of d gates^T h_prev: the steps after the first read
+        // h_prev from the forward's output, the first from the initial state.
+        if t > 1 {
+            matmul(
+                (4 * h, h, (t - 1) * b),
+                dw,
+                (h, 1),
+                false,
+                &dx[b * 4 * h..],
+                (1, 4 * h),
+                res,
+                (row, 1),
+                Parallelism::Rayon(threads()),
+            );
+        }
+        matmul(
+            (4 * h, h, b),
+            dw,
+            (h, 1),
+            t > 1,
+            &dx[..b * 4 * h],
+            (1, 4 * h),
+            &s0,
+            (2 * h, 1),
+            Parallelism::Rayon(threads()),
+        );
+        for r in 0..b {
+            ds0[r * 2 * h..][..h].copy_from_slice(&dh_next[r * h..][..h]);
+            ds0[r * 2 * h + h..][..h].copy_from_slice(&dc_next[r * h..][..h]);
+        }
+        out
+    }
+}
+
+impl CustomOp3 for Sequence {
+    fn name(&self) -> &'static str {
+        "fast-lstm-sequence"
+    }
+    fn cpu_fwd(
+        &self,
+        s1: &CpuStorage,
+        l1: &Layout,
+        s2: &CpuStorage,
+        l2: &Layout,
+        s3: &CpuStorage,
+        l3: &Layout,
+    ) -> Result<(CpuStorage, Shape)> {
+        let (t, b, _) = l1.shape().dims3()?;
+        let (_, h) = l2.shape().dims2()?;
+        let k = SequenceFwd((t, b, h));
+        let out = dispatch(self.name(), [(s1, l1), (s2, l2), (s3, l3)], &k)?;
+        Ok((out, Shape::from((t, b, SEQ_ROW * h))))
+    }
+    fn bwd(
+        &self,
+        _xproj: &Tensor,
+        w_hh: &Tensor,
+        state0: &Tensor,
+        res: &Tensor,
+        grad: &Tensor,
+    ) -> Result<(Option<Tensor>, Option<Tensor>, Option<Tensor>)> {
+        let (t, b, _) = res.dims3()?;
+        let h = w_hh.dim(1)?;
+        let op = SequenceGrad {
+            state0: state0
+                .to_dtype(candle_core::DType::F64)?
+                .flatten_all()?
+                .to_vec1::<f64>()?,
+            dims: (t, b, h),
+        };
+        let packed = res.apply_op3_no_bwd(&grad.contiguous()?, w_hh, &op)?;
+        let n_x = t * b * 4 * h;
+        let dx = packed.narrow(0, 0, n_x)?.reshape((t, b, 4 * h))?;
+        let dw = packed.narrow(0, n_x, 4 * h * h)?.reshape((4 * h, h))?;
+        let ds = packed
+            .narrow(0, n_x + 4 * h * h, b * 2 * h)?
+            .reshape((b, 2 * h))?;
+        Ok((Some(dx), Some(dw), Some(ds)))
+    }
+}
+
+impl CustomOp3 for SequenceGrad {
+    fn name(&self) -> &'static str {
+        "fast-lstm-sequence-grad"
+    }
+    fn cpu_fwd(
+        &self,
+        s1: &CpuStorage,
+        l1: &Layout,
+        s2: &CpuStorage,
+        l2: &Layout,
+        s3: &CpuStorage,
+        l3: &Layout,
+    ) -> Result<(CpuStorage, Shape)> {
+        let (t, b, h) = self.dims;
+        let out = dispatch(self.name(), [(s1, l1), (s2, l2), (s3, l3)], self)?;
+        Ok((out, Shape::from(t * b * 4 * h + 4 * h * h + b * 2 * h)))
+    }
+}
+
 #[cfg(test)]
 mod tests {
     use super::*;
@@ -253,6 +540,103 @@ mod tests {
         let c = det(&[2, 4], 2, DType::F32).unwrap();
         let e = lstm_pointwise_fast(&g, &c).unwrap_err();
         assert!(format!("{e}").contains("(B, 4H)"), "{e}");
+    }
+
+    type Seq = fn(&Tensor, (&Tensor, &Tensor), &Tensor) -> Result<(Tensor, Tensor)>;
+
+    /// hs, cs and the gradients of sum(hs * r1) + sum(c_T * r2) with respect to xproj, w_hh,
+    /// h0 and c0.
+    fn run_seq(f: Seq, t: usize, b: usize, h: usize, dtype: DType) -> Result<[Tensor; 6]> {
+        let xp = Var::from_tensor(&(det(&[t, b, 4 * h], 51, dtype)? * 2.0)?)?;
+        let w = Var::from_tensor(&(det(&[4 * h, h], 52, dtype)? * 0.7)?)?;
+        let h0 = Var::from_tensor(&det(&[b, h], 53, dtype)?)?;
+        let c0 = Var::from_tensor(&det(&[b, h], 54, dtype)?)?;
+        let (hs, cs) = f(
+            xp.as_tensor(),
+            (h0.as_tensor(), c0.as_tensor()),
+            w.as_tensor(),
+        )?;
+        let r1 = det(&[t, b, h], 55, dtype)?;
+        let r2 = det(&[b, h], 56, dtype)?;
+        let loss = ((&hs * &r1)?.sum_all()? + (cs.get(t - 1)? * &r2)?.sum_all()?)?;
+        let g = loss.backward()?;
+        let get = |v: &Var| g.get(v.as_tensor()).unwrap().clone();
+        Ok([hs, cs, get(&xp), get(&w), get(&h0), get(&c0)])
+    }
+
+    /// The fused sequence against step-by-step plain candle: one step, batch 1, odd sizes.
+    #[test]
+    fn fused_sequence_matches_plain_candle() {
+        for (t, b, h) in [(1, 1, 3), (2, 1, 5), (6, 3, 7), (4, 5, 33)] {
+            for (dtype, tol) in [(DType::F64, 1e-11), (DType::F32, 2e-5)] {
+                let fast = run_seq(lstm_sequence_fast, t, b, h, dtype).unwrap();
+                let plain = run_seq(lstm_sequence_plain, t, b, h, dtype).unwrap();
+                for (k, (a, p)) in fast.iter().zip(&plain).enumerate() {
+                    let e = rel_err(a, p).unwrap();
+                    assert!(
+                        e < tol,
+                        "T {t} B {b} H {h} {dtype:?} output {k}: rel err {e}"
+                    );
+                }
+            }
+        }
+    }
+
+    /// The fused sequence's weight and initial-state gradients against central differences.
+    #[test]
+    fn fused_sequence_gradient_matches_finite_differences() {
+        let (t, b, h) = (3, 2, 2);
+        let [_, _, _, dw, dh0, _] = run_seq(lstm_sequence_fast, t, b, h, DType::F64).unwrap();
+        let xp = (det(&[t, b, 4 * h], 51, DType::F64).unwrap() * 2.0).unwrap();
+        let w = (det(&[4 * h, h], 52, DType::F64).unwrap() * 0.7).unwrap();
+        let h0 = det(&[b, h], 53, DType::F64).unwrap();
+        let c0 = det(&[b, h], 54, DType::F64).unwrap();
+        let r1 = det(&[t, b, h], 55, DType::F64).unwrap();
+        let r2 = det(&[b, h], 56, DType::F64).unwrap();
+        let loss = |w: &Tensor, h0: &Tensor| -> f64 {
+            let (hs, cs) = lstm_sequence_fast(&xp, (h0, &c0), w).unwrap();
+            ((&hs * &r1).unwrap().sum_all().unwrap()
+                + (cs.get(t - 1).unwrap() * &r2).unwrap().sum_all().unwrap())
+            .unwrap()
+            .to_scalar::<f64>()
+            .unwrap()
+        };
+        let bump = |x: &Tensor, k: usize, by: f64| -> Tensor {
+            let mut v = x.flatten_all().unwrap().to_vec1::<f64>().unwrap();
+            v[k] += by;
+            Tensor::from_vec(v, x.dims(), x.device()).unwrap()
+        };
+        let eps = 1e-6;
+        let dw = dw.flatten_all().unwrap().to_vec1::<f64>().unwrap();
+        for (k, want) in dw.iter().enumerate() {
+            let fd = (loss(&bump(&w, k, eps), &h0) - loss(&bump(&w, k, -eps), &h0)) / (2.0 * eps);
+            assert!((fd - want).abs() < 1e-7, "d w_hh[{k}]: fd {fd}, op {want}");
+        }
+        let dh0 = dh0.flatten_all().unwrap().to_vec1::<f64>().unwrap();
+        for (k, want) in dh0.iter().enumerate() {
+            let fd = (loss(&w, &bump(&h0, k, eps)) - loss(&w, &bump(&h0, k, -eps))) / (2.0 * eps);
+            assert!((fd - want).abs() < 1e-7, "d h0[{k}]: fd {fd}, op {want}");
+        }
+    }
+
+    /// The sequence equals the cell applied step after step (the public entries, weights in).
+    #[test]
+    fn sequence_equals_the_cell_step_by_step() {
+        let (t, b, i, h) = (5, 2, 3, 4);
+        let xs = det(&[t, b, i], 61, DType::F64).unwrap();
+        let h0 = det(&[b, h], 62, DType::F64).unwrap();
+        let c0 = det(&[b, h], 63, DType::F64).unwrap();
+        let w_ih = det(&[4 * h, i], 64, DType::F64).unwrap();
+        let w_hh = det(&[4 * h, h], 65, DType::F64).unwrap();
+        let bias = det(&[4 * h], 66, DType::F64).unwrap();
+        let (hs, cs) = crate::ops::lstm_sequence(&xs, (&h0, &c0), &w_ih, &w_hh, &bias).unwrap();
+        let (mut hh, mut cc) = (h0, c0);
+        for k in 0..t {
+            let x = xs.get(k).unwrap();
+            (hh, cc) = crate::ops::lstm_cell(&x, (&hh, &cc), &w_ih, &w_hh, &bias).unwrap();
+            assert!(rel_err(&hs.get(k).unwrap(), &hh).unwrap() < 1e-12);
+            assert!(rel_err(&cs.get(k).unwrap(), &cc).unwrap() < 1e-12);
+        }
     }
 
     /// The whole cell against torch's LSTMCell equations written out by hand in f64.

@@ -20,7 +20,9 @@ mod warp;
 
 pub use conv2d::{set_conv_strategy, ConvStrategy, AUTO_MIN_PIXELS};
 pub use cue_l1::{cue_l1_fast, cue_l1_plain, CueL1};
-pub use lstm::{lstm_pointwise_fast, lstm_pointwise_plain};
+pub use lstm::{
+    lstm_pointwise_fast, lstm_pointwise_plain, lstm_sequence_fast, lstm_sequence_plain,
+};
 pub use softmax::{softmax_expectation, softmax_expectation_fast, softmax_expectation_plain};
 pub use ssim::{ssim_dissimilarity_fast, ssim_dissimilarity_plain};
 pub use warp::{bilinear_sample, bilinear_sample_fast, bilinear_sample_plain, inside_mask};
@@ -289,5 +291,29 @@ pub fn lstm_cell(
         lstm_pointwise_fast(&gates, c)
     } else {
         lstm_pointwise_plain(&gates, c)
+    }
+}
+
+/// An LSTM over a whole sequence, the same as `lstm_cell` step after step: `xs` (T, B, I), the
+/// initial state `h0`, `c0` (B, H), weights as in `lstm_cell`. Returns (hs, cs), each (T, B, H):
+/// the hidden and cell state after every step. The input projection of all steps is one matmul;
+/// with `fast_ops()` on, the recurrence and its backpropagation through time are one fused op.
+pub fn lstm_sequence(
+    xs: &Tensor,
+    (h0, c0): (&Tensor, &Tensor),
+    w_ih: &Tensor,
+    w_hh: &Tensor,
+    bias: &Tensor,
+) -> Result<(Tensor, Tensor)> {
+    let (t, b, i) = xs.dims3()?;
+    let xproj = xs
+        .reshape((t * b, i))?
+        .matmul(&w_ih.t()?)?
+        .broadcast_add(bias)?;
+    let xproj = xproj.reshape((t, b, xproj.dim(1)?))?;
+    if fast_ops() {
+        lstm_sequence_fast(&xproj, (h0, c0), w_hh)
+    } else {
+        lstm_sequence_plain(&xproj, (h0, c0), w_hh)
     }
 }

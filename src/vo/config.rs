@@ -154,16 +154,22 @@ mod tests {
             assert_eq!(c.train.epochs, cpu.train.epochs, "{}", p.display());
         }
         paths.extend(seeds);
-        // The volume-floor experiment: cpu.toml plus the floor, seeds 0 and 1.
-        let floor = listing("floor");
-        assert_eq!(floor.len(), 2, "the volume floor on two seeds");
-        for p in &floor {
+        // The CPU profile has the floor under the LM volumes' spread; the ablations are the same
+        // schedule without it (seeds 0 and 1).
+        let cpu = VoConfig::load(&root.join("cpu.toml")).unwrap();
+        assert!(cpu.loss.volume_std_weight > 0.0 && cpu.loss.volume_std_floor_bins > 0.0);
+        let ablations = listing("ablations");
+        assert_eq!(
+            ablations.len(),
+            2,
+            "the CPU profile without the floor, two seeds"
+        );
+        for p in &ablations {
             let c = VoConfig::load(p).unwrap();
-            assert!(c.loss.volume_std_weight > 0.0 && c.loss.volume_std_floor_bins > 0.0);
-            let cpu = VoConfig::load(&root.join("cpu.toml")).unwrap();
+            assert_eq!(c.loss.volume_std_weight, 0.0, "{}", p.display());
             assert_eq!(c.train.epochs, cpu.train.epochs, "{}", p.display());
         }
-        paths.extend(floor);
+        paths.extend(ablations);
         for p in paths {
             let c = VoConfig::load(&p).unwrap();
             let name = p.file_name().unwrap().to_string_lossy().to_string();

@@ -153,6 +153,9 @@ pub fn predict_pairs(
     Ok(predict_pairs_with_spread(net, data, pairs, batch, sigma)?.0)
 }
 
+/// Per pair: the motion (lateral, forward, yaw), and the LM volumes' std (CP-Net head only).
+type PairsWithSpread = (Vec<[f32; 3]>, Option<Vec<[f32; 3]>>);
+
 /// As `predict_pairs`, plus each pair's LM volume std (CP-Net head only; see
 /// `PoseOutput::volume_std`).
 pub fn predict_pairs_with_spread(
@@ -161,7 +164,7 @@ pub fn predict_pairs_with_spread(
     pairs: &[(usize, usize)],
     batch: usize,
     sigma: f32,
-) -> Result<(Vec<[f32; 3]>, Option<Vec<[f32; 3]>>)> {
+) -> Result<PairsWithSpread> {
     let dev = Device::Cpu;
     let input = net.cfg.input;
     let (w, h) = (data.width, data.height);

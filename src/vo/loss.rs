@@ -89,7 +89,7 @@ pub fn volume_floor_penalty(
             Some(t) => (t + hinge)?,
         });
     }
-    Ok((total.expect("three volumes") * weight)?)
+    total.expect("three volumes") * weight
 }
 
 /// Error of an invalid candidate, so the minimum never picks it.

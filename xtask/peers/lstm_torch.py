@@ -1,6 +1,7 @@
 """Peer of `cargo xtask bench lstm`: torch.nn.LSTMCell (input 48) unrolled over --unroll steps,
-then backward through all of them; prints the median time per unroll and cell-steps/s.
-Run with the same --batch/--hidden/--unroll and thread count as the Rust bench, in one session."""
+then backward through all of them, and the same through torch.nn.LSTM over the whole sequence;
+prints the median time per unroll and cell-steps/s of each. Run with the same
+--batch/--hidden/--unroll and thread count as the Rust bench, in one session."""
 import argparse
 import time
 
@@ -15,10 +16,12 @@ p.add_argument("--threads", type=int, default=2)
 a = p.parse_args()
 torch.set_num_threads(a.threads)
 cell = torch.nn.LSTMCell(48, a.hidden)
+lstm = torch.nn.LSTM(48, a.hidden)
 xs = [torch.randn(a.batch, 48) for _ in range(a.unroll)]
+xs_all = torch.stack(xs)
 
 
-def step():
+def cell_per_step():
     h = torch.zeros(a.batch, a.hidden)
     c = torch.zeros(a.batch, a.hidden)
     loss = 0.0
@@ -28,16 +31,26 @@ def step():
     loss.backward()
 
 
-step()
-times = []
-t0 = time.perf_counter()
-while len(times) < 3 or (time.perf_counter() - t0 < a.seconds and len(times) < 200):
-    t = time.perf_counter()
+def whole_sequence():
+    hs, _ = lstm(xs_all)
+    hs.pow(2).mean(dim=(1, 2)).sum().backward()
+
+
+def report(name, step):
     step()
-    times.append(time.perf_counter() - t)
-times.sort()
-med = times[len(times) // 2]
-print(
-    f"lstm batch={a.batch} hidden={a.hidden} unroll={a.unroll} pytorch {torch.__version__}: "
-    f"{med * 1e3:.2f} ms per unroll (forward+backward), {a.batch * a.unroll / med:.0f} cell-steps/s"
-)
+    times = []
+    t0 = time.perf_counter()
+    while len(times) < 3 or (time.perf_counter() - t0 < a.seconds and len(times) < 200):
+        t = time.perf_counter()
+        step()
+        times.append(time.perf_counter() - t)
+    times.sort()
+    med = times[len(times) // 2]
+    print(
+        f"lstm batch={a.batch} hidden={a.hidden} unroll={a.unroll} pytorch {torch.__version__} {name}: "
+        f"{med * 1e3:.2f} ms per unroll (forward+backward), {a.batch * a.unroll / med:.0f} cell-steps/s"
+    )
+
+
+report("LSTMCell per step", cell_per_step)
+report("nn.LSTM whole sequence", whole_sequence)

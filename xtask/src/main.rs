@@ -262,8 +262,31 @@ fn bench_lstm(batch: usize, hidden: usize, unroll: usize, seconds: f64) -> Resul
         loss.expect("unroll >= 1").backward()?;
         Ok(())
     };
+    // The same loss through the whole-sequence op: mean over (B, H) of h^2, summed over steps.
+    let xs_all = Tensor::stack(&xs, 0)?;
+    let sequence = || -> Result<()> {
+        let h0 = Tensor::zeros((batch, hidden), candle_core::DType::F32, &dev)?;
+        let (hs, _) = uvonav::ops::lstm_sequence(
+            &xs_all,
+            (&h0, &h0),
+            w_ih.as_tensor(),
+            w_hh.as_tensor(),
+            bias.as_tensor(),
+        )?;
+        (hs.sqr()?.sum_all()? / (batch * hidden) as f64)?.backward()?;
+        Ok(())
+    };
     let mut rates = Vec::new();
-    for (name, fast) in [("plain candle", false), ("uvonav fast", true)] {
+    let cell_step: &dyn Fn() -> Result<()> = &step;
+    for (name, fast, step) in [
+        ("plain candle, cell per step", false, cell_step),
+        ("uvonav fast, cell per step", true, cell_step),
+        (
+            "uvonav fast, whole sequence",
+            true,
+            &sequence as &dyn Fn() -> Result<()>,
+        ),
+    ] {
         uvonav::ops::set_fast_ops(fast);
         step()?; // warm-up
         let mut v = Vec::new();
@@ -283,7 +306,11 @@ fn bench_lstm(batch: usize, hidden: usize, unroll: usize, seconds: f64) -> Resul
         rates.push(per_s);
     }
     uvonav::ops::set_fast_ops(true);
-    println!("fast / plain: {:.2}x", rates[1] / rates[0]);
+    println!(
+        "against plain candle: fast cell {:.2}x, whole sequence {:.2}x",
+        rates[1] / rates[0],
+        rates[2] / rates[0]
+    );
     Ok(())
 }
 
