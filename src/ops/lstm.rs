@@ -261,6 +261,8 @@ impl Kernel<3> for SequenceFwd {
             } else {
                 (&done[(k - 1) * step..], row)
             };
+            // One thread: splitting a B-row product (B ~ 16) over the cores cost more than it
+            // saved (interleaved, 102-110 ms per 64-step unroll with 2 threads, 95-102 with one).
             matmul(
                 (b, 4 * h, h),
                 &mut cur[2 * h..],
@@ -270,7 +272,7 @@ impl Kernel<3> for SequenceFwd {
                 (prev_rs, 1),
                 w,
                 (1, h),
-                Parallelism::Rayon(threads()),
+                Parallelism::None,
             );
             // Activations in place of the pre-activations, then c, h and tanh(c): the backward
             // needs no transcendental function.
@@ -340,7 +342,7 @@ impl Kernel<3> for SequenceGrad {
                         dcn[j] = dc * f;
                     }
                 });
-            // d h_prev = d gates W_hh.
+            // d h_prev = d gates W_hh (one thread, as the forward's product).
             matmul(
                 (b, h, 4 * h),
                 &mut dh_next,
@@ -350,7 +352,7 @@ impl Kernel<3> for SequenceGrad {
                 (4 * h, 1),
                 w,
                 (h, 1),
-                Parallelism::Rayon(threads()),
+                Parallelism::None,
             );
         }
         // d W_hh = sum over steps and rows of d gates^T h_prev: the steps after the first read
