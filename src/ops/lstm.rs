@@ -58,20 +58,41 @@ struct Pointwise(usize);
 /// (gates, c_prev, d[h | c]) -> [d gates | d c_prev] (B, 5H); no backward.
 struct PointwiseGrad(usize);
 
+/// One unit's step from its gate pre-activations [i, f, g, o] and previous cell:
+/// (the activations, the new cell c, tanh(c)). Shared by the cell op and the sequence op.
 #[inline(always)]
-fn sigmoid(x: f64) -> f64 {
-    1.0 / (1.0 + (-x).exp())
+fn unit_forward<T: Real>(pre: [T; 4], c_prev: T) -> ([T; 4], T, T) {
+    let act = [
+        pre[0].sigmoid(),
+        pre[1].sigmoid(),
+        pre[2].tanh(),
+        pre[3].sigmoid(),
+    ];
+    let c = act[1] * c_prev + act[0] * act[2];
+    (act, c, c.tanh())
 }
 
-/// The four gate activations of unit `j` of one row of gates.
+/// One unit's backward: from the activations [i, f, g, o], the previous cell, tanh(c) and the
+/// gradients of h and of c, the gradients of the four pre-activations and of the previous cell.
 #[inline(always)]
-fn gates_at<T: Real>(g: &[T], h: usize, j: usize) -> [f64; 4] {
-    [
-        sigmoid(g[j].to_f64()),
-        sigmoid(g[h + j].to_f64()),
-        g[2 * h + j].to_f64().tanh(),
-        sigmoid(g[3 * h + j].to_f64()),
-    ]
+fn unit_backward<T: Real>(act: [T; 4], c_prev: T, tc: T, dh: T, dc_out: T) -> ([T; 4], T) {
+    let [i, f, g, o] = act;
+    let dc = dc_out + dh * o * (T::ONE - tc * tc);
+    (
+        [
+            dc * g * i * (T::ONE - i),
+            dc * c_prev * f * (T::ONE - f),
+            dc * i * (T::ONE - g * g),
+            dh * tc * o * (T::ONE - o),
+        ],
+        dc * f,
+    )
+}
+
+/// The four pre-activations of unit `j` of one row of gates (B, 4H).
+#[inline(always)]
+fn pre_at<T: Real>(g: &[T], h: usize, j: usize) -> [T; 4] {
+    [g[j], g[h + j], g[2 * h + j], g[3 * h + j]]
 }
 
 impl Kernel<2> for Pointwise {
@@ -84,10 +105,9 @@ impl Kernel<2> for Pointwise {
             .with_min_len(min_blocks(6 * h))
             .for_each(|((o, g), c)| {
                 for j in 0..h {
-                    let [i, f, gg, og] = gates_at(g, h, j);
-                    let cn = f * c[j].to_f64() + i * gg;
-                    o[j] = T::from_f64(og * cn.tanh());
-                    o[h + j] = T::from_f64(cn);
+                    let ([.., og], cn, tc) = unit_forward(pre_at(g, h, j), c[j]);
+                    o[j] = og * tc;
+                    o[h + j] = cn;
                 }
             });
         out
@@ -105,16 +125,13 @@ impl Kernel<3> for PointwiseGrad {
             .with_min_len(min_blocks(11 * h))
             .for_each(|(((o, g), c), d)| {
                 for j in 0..h {
-                    let [i, f, gg, og] = gates_at(g, h, j);
-                    let cp = c[j].to_f64();
-                    let tc = (f * cp + i * gg).tanh();
-                    let (dh, dc_out) = (d[j].to_f64(), d[h + j].to_f64());
-                    let dc = dc_out + dh * og * (1.0 - tc * tc);
-                    o[j] = T::from_f64(dc * gg * i * (1.0 - i));
-                    o[h + j] = T::from_f64(dc * cp * f * (1.0 - f));
-                    o[2 * h + j] = T::from_f64(dc * i * (1.0 - gg * gg));
-                    o[3 * h + j] = T::from_f64(dh * tc * og * (1.0 - og));
-                    o[4 * h + j] = T::from_f64(dc * f);
+                    // The cell op keeps nothing for its backward: recompute the activations.
+                    let (act, _, tc) = unit_forward(pre_at(g, h, j), c[j]);
+                    let (dpre, dc_prev) = unit_backward(act, c[j], tc, d[j], d[h + j]);
+                    for (q, v) in dpre.into_iter().enumerate() {
+                        o[q * h + j] = v;
+                    }
+                    o[4 * h + j] = dc_prev;
                 }
             });
         out
@@ -283,16 +300,13 @@ impl Kernel<3> for SequenceFwd {
                     let (hc, rest) = o.split_at_mut(2 * h);
                     let (gates, tc) = rest.split_at_mut(4 * h);
                     for j in 0..h {
-                        let i = gates[j].sigmoid();
-                        let f = gates[h + j].sigmoid();
-                        let g = gates[2 * h + j].tanh();
-                        let og = gates[3 * h + j].sigmoid();
-                        let c = f * prev[r * prev_rs + h + j] + i * g;
-                        let t_c = c.tanh();
-                        (gates[j], gates[h + j], gates[2 * h + j], gates[3 * h + j]) =
-                            (i, f, g, og);
+                        let (act, c, t_c) =
+                            unit_forward(pre_at(gates, h, j), prev[r * prev_rs + h + j]);
+                        for (q, v) in act.into_iter().enumerate() {
+                            gates[q * h + j] = v;
+                        }
                         tc[j] = t_c;
-                        hc[j] = og * t_c;
+                        hc[j] = act[3] * t_c;
                         hc[h + j] = c;
                     }
                 });
@@ -330,16 +344,14 @@ impl Kernel<3> for SequenceGrad {
                         &res[(k - 1) * step + r * row + h..][..h]
                     };
                     for j in 0..h {
-                        let (i, f, gg, og) =
-                            (o[2 * h + j], o[3 * h + j], o[4 * h + j], o[5 * h + j]);
-                        let tc = o[6 * h + j];
-                        let dh = gv[j] + dhn[j];
-                        let dc = gv[h + j] + dcn[j] + dh * og * (T::ONE - tc * tc);
-                        dgr[j] = dc * gg * i * (T::ONE - i);
-                        dgr[h + j] = dc * c_prev[j] * f * (T::ONE - f);
-                        dgr[2 * h + j] = dc * i * (T::ONE - gg * gg);
-                        dgr[3 * h + j] = dh * tc * og * (T::ONE - og);
-                        dcn[j] = dc * f;
+                        let act = pre_at(&o[2 * h..], h, j);
+                        let (dh, dc_out) = (gv[j] + dhn[j], gv[h + j] + dcn[j]);
+                        let (dpre, dc_prev) =
+                            unit_backward(act, c_prev[j], o[6 * h + j], dh, dc_out);
+                        for (q, v) in dpre.into_iter().enumerate() {
+                            dgr[q * h + j] = v;
+                        }
+                        dcn[j] = dc_prev;
                     }
                 });
             // d h_prev = d gates W_hh (one thread, as the forward's product).
@@ -656,6 +668,7 @@ mod tests {
         let (xv, hv, cv, wi, wh) = (v(&x), v(&h0), v(&c0), v(&w_ih), v(&w_hh));
         let bv = bias.to_vec1::<f64>().unwrap();
         let (hn, cn) = (v(&hn), v(&cn));
+        let sigmoid = |x: f64| 1.0 / (1.0 + (-x).exp());
         for r in 0..b {
             let pre = |k: usize| -> f64 {
                 bv[k]

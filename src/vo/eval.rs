@@ -142,23 +142,12 @@ pub fn trajectories(data: &VoData) -> Vec<std::ops::Range<usize>> {
     out
 }
 
-/// The network's motion estimates for frame pairs (a, b): b's pose in a's frame.
-pub fn predict_pairs(
-    net: &CpNet,
-    data: &VoData,
-    pairs: &[(usize, usize)],
-    batch: usize,
-    sigma: f32,
-) -> Result<Vec<[f32; 3]>> {
-    Ok(predict_pairs_with_spread(net, data, pairs, batch, sigma)?.0)
-}
-
 /// Per pair: the motion (lateral, forward, yaw), and the LM volumes' std (CP-Net head only).
 type PairsWithSpread = (Vec<[f32; 3]>, Option<Vec<[f32; 3]>>);
 
-/// As `predict_pairs`, plus each pair's LM volume std (CP-Net head only; see
-/// `PoseOutput::volume_std`).
-pub fn predict_pairs_with_spread(
+/// The network's motion estimates for frame pairs (a, b), b's pose in a's frame, and each pair's
+/// LM volume std (CP-Net head only; see `PoseOutput::volume_std`).
+pub fn predict_pairs(
     net: &CpNet,
     data: &VoData,
     pairs: &[(usize, usize)],
@@ -272,7 +261,7 @@ pub fn evaluate(
     let mut net_est = Vec::with_capacity(pairs.len());
     let mut spreads: Vec<[f32; 3]> = Vec::new();
     for chunk in pairs.chunks(256) {
-        let (p, sp) = predict_pairs_with_spread(net, data, chunk, opts.batch, cfg.loss.edge_sigma)?;
+        let (p, sp) = predict_pairs(net, data, chunk, opts.batch, cfg.loss.edge_sigma)?;
         spreads.extend(sp.unwrap_or_default());
         let r = refine_pairs(
             data,

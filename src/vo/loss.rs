@@ -73,15 +73,11 @@ pub fn volume_floor_penalty(
     floor_bins: f64,
     weight: f64,
 ) -> Result<Tensor> {
+    let vars = crate::vo::net::volume_variances(logits, bins)?;
     let mut total: Option<Tensor> = None;
-    for (lg, b) in logits.iter().zip([&bins.lateral, &bins.forward, &bins.yaw]) {
-        let step = (b.hi - b.lo) as f64 / (b.n.max(2) - 1) as f64;
-        let v = Tensor::from_vec(b.values(), (1, b.n), lg.device())?.to_dtype(lg.dtype())?;
-        let p = candle_nn::ops::softmax(lg, candle_core::D::Minus1)?;
-        let e = p.broadcast_mul(&v)?.sum_keepdim(1)?;
-        let var = p.broadcast_mul(&v.broadcast_sub(&e)?.sqr()?)?.sum(1)?;
+    for (var, b) in vars.iter().zip([&bins.lateral, &bins.forward, &bins.yaw]) {
         let log_sd = ((var + 1e-12)?.log()? * 0.5)?;
-        let hinge = (log_sd.neg()? + (floor_bins * step).ln())?
+        let hinge = (log_sd.neg()? + (floor_bins * b.step() as f64).ln())?
             .relu()?
             .mean_all()?;
         total = Some(match total {

@@ -9,7 +9,7 @@
 use super::cues::CueSet;
 use super::geometry::MotionBatch;
 use crate::ops;
-use candle_core::{Module, Result, Tensor, D};
+use candle_core::{DType, Module, Result, Tensor, D};
 use candle_nn::{Init, Linear, VarBuilder};
 use serde::{Deserialize, Serialize};
 
@@ -24,8 +24,12 @@ pub struct Bins {
 
 impl Bins {
     pub fn values(&self) -> Vec<f32> {
-        let step = (self.hi - self.lo) / (self.n.max(2) - 1) as f32;
+        let step = self.step();
         (0..self.n).map(|i| self.lo + step * i as f32).collect()
+    }
+    /// The spacing of the bin centres.
+    pub fn step(&self) -> f32 {
+        (self.hi - self.lo) / (self.n.max(2) - 1) as f32
     }
     pub fn contains(&self, v: f32) -> bool {
         v >= self.lo && v <= self.hi
@@ -356,25 +360,32 @@ impl PoseOutput {
         let Some(logits) = &self.logits else {
             return Ok(None);
         };
-        let mut cols = Vec::with_capacity(3);
-        for (lg, b) in logits.iter().zip([&bins.lateral, &bins.forward, &bins.yaw]) {
-            let lg = lg.to_dtype(candle_core::DType::F64)?;
-            let v = Tensor::from_vec(
-                b.values().iter().map(|&x| x as f64).collect::<Vec<_>>(),
-                (1, b.n),
-                lg.device(),
-            )?;
-            let p = candle_nn::ops::softmax(&lg, D::Minus1)?;
-            let e = p.broadcast_mul(&v)?.sum_keepdim(1)?;
-            let var = p.broadcast_mul(&v.broadcast_sub(&e)?.sqr()?)?.sum(1)?;
-            cols.push(var.sqrt()?.to_vec1::<f64>()?);
-        }
+        let sd = volume_variances(logits, bins)?
+            .iter()
+            .map(|v| v.sqrt()?.to_dtype(DType::F32)?.to_vec1::<f32>())
+            .collect::<Result<Vec<_>>>()?;
         Ok(Some(
-            (0..cols[0].len())
-                .map(|i| [cols[0][i] as f32, cols[1][i] as f32, cols[2][i] as f32])
+            (0..sd[0].len())
+                .map(|i| [sd[0][i], sd[1][i], sd[2][i]])
                 .collect(),
         ))
     }
+}
+
+/// The variance of each LM probability volume (lateral, forward, yaw), per row, differentiable:
+/// sum_k p_k (v_k - E)^2 with p = softmax(logits) over the bin values v.
+pub fn volume_variances(logits: &[Tensor; 3], bins: &BinSet) -> Result<[Tensor; 3]> {
+    let var = |lg: &Tensor, b: &Bins| -> Result<Tensor> {
+        let v = Tensor::from_vec(b.values(), (1, b.n), lg.device())?.to_dtype(lg.dtype())?;
+        let p = candle_nn::ops::softmax(lg, D::Minus1)?;
+        let e = p.broadcast_mul(&v)?.sum_keepdim(1)?;
+        p.broadcast_mul(&v.broadcast_sub(&e)?.sqr()?)?.sum(1)
+    };
+    Ok([
+        var(&logits[0], &bins.lateral)?,
+        var(&logits[1], &bins.forward)?,
+        var(&logits[2], &bins.yaw)?,
+    ])
 }
 
 /// The LM expectation: softmax over the bins of `logits` (B, N) weighted by `values` (1, N).

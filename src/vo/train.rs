@@ -58,7 +58,7 @@ fn two_hot(
     dev: &Device,
 ) -> Result<Tensor> {
     let n = bins.n.max(2);
-    let step = (bins.hi - bins.lo) / (n - 1) as f32;
+    let step = bins.step();
     let mut v = Vec::new();
     let mut rows = 0;
     for x in values {
