@@ -1,6 +1,7 @@
 //! CPU fast path for 2-D convolution (NCHW input, OIHW weights): im2col + `gemm` matmul for the
 //! forward pass and for both gradients, wrapped as candle custom ops so autograd keeps working.
 
+use super::conv_pairs;
 use super::eltwise::{dispatch, Kernel, Real};
 use super::im2col::{
     self, col2im, col2im_ld, im2col_ld, inner_par, matmul, split_over_batch, threads, Elem, Geom,
@@ -18,8 +19,13 @@ pub enum ConvStrategy {
     /// The whole batch unfolded into one [k][n*p] matrix and one gemm spread over the threads:
     /// best for the late layers' small maps, where per-image products are tiny and badly shaped.
     Batched,
-    /// Per image for maps of at least `AUTO_MIN_PIXELS` output pixels when there are at least
-    /// as many images as threads; batched otherwise (small maps, or a batch too small to spread).
+    /// One product per (output pixel, input pixel) pair, the batch in the columns, taps that
+    /// read only padding skipped (see `conv_pairs`): for tiny maps.
+    Pairs,
+    /// Pairs for maps of at most `AUTO_PAIRS_MAX_PIXELS` output pixels (kernels over 1x1); per
+    /// image for maps of at
+    /// least `AUTO_MIN_PIXELS` when there are at least as many images as threads; batched
+    /// otherwise (small maps, or a batch too small to spread).
     Auto,
 }
 
@@ -29,6 +35,14 @@ pub enum ConvStrategy {
 /// under 16 pixels go batched; at 4x4 and above, per-image
 /// products keep their unfolding in cache and win (the 7x7 stem: 46 against 19 GFLOP/s).
 pub const AUTO_MIN_PIXELS: usize = 16;
+
+/// Output pixels per image up to which `Auto` goes by pixel pairs (kernels wider than 1x1 only;
+/// a 1x1 kernel reads no padding, and its one big product is faster). On a 2x2 map 5/9 of a 3x3
+/// unfolding is padding, on a 4x4 map 11/36. Measured with `cargo xtask bench train-step
+/// --detail` in one window (BENCHMARKS.md): the 4x4 3x3 convolutions went from 26 to 13-14 ms
+/// (64x64 frames, 128 channels) and from 172-188 to 110-115 ms (128x128, 256 channels); up to 64
+/// pixels (8x8 maps) the results were mixed, so 8x8 stays unfolded.
+pub const AUTO_PAIRS_MAX_PIXELS: usize = 16;
 
 thread_local! {
     static STRATEGY: Cell<ConvStrategy> = const { Cell::new(ConvStrategy::Auto) };
@@ -40,12 +54,17 @@ pub fn set_conv_strategy(s: ConvStrategy) {
     STRATEGY.with(|c| c.set(s));
 }
 
-/// Whether this convolution runs batched under the current strategy.
-fn batched_layout(g: &Geom) -> bool {
+/// The layout this convolution runs in under the current strategy (never `Auto`).
+fn layout(g: &Geom) -> ConvStrategy {
     match STRATEGY.with(|c| c.get()) {
-        ConvStrategy::PerImage => false,
-        ConvStrategy::Batched => true,
-        ConvStrategy::Auto => g.p() < AUTO_MIN_PIXELS || !split_over_batch(g.n),
+        ConvStrategy::Auto if g.p() <= AUTO_PAIRS_MAX_PIXELS && g.kh * g.kw > 1 => {
+            ConvStrategy::Pairs
+        }
+        ConvStrategy::Auto if g.p() < AUTO_MIN_PIXELS || !split_over_batch(g.n) => {
+            ConvStrategy::Batched
+        }
+        ConvStrategy::Auto => ConvStrategy::PerImage,
+        forced => forced,
     }
 }
 
@@ -209,8 +228,10 @@ fn scratch<T: Elem>(g: &Geom, rows: usize) -> Scratch<T> {
 
 /// y[n][o][p] = W[o][k] * col_n[k][p], by bands of output rows (see `TILE_ENTRIES`).
 pub(crate) fn forward<T: Elem>(g: &Geom, x: &[T], w: &[T]) -> Vec<T> {
-    if batched_layout(g) {
-        return forward_batched(g, x, w);
+    match layout(g) {
+        ConvStrategy::Batched => return forward_batched(g, x, w),
+        ConvStrategy::Pairs => return conv_pairs::forward(g, x, w),
+        _ => {}
     }
     let (k, p, img_len) = (g.k(), g.p(), g.c * g.h * g.w);
     let mut y = vec![T::ZERO; g.n * g.o * p];
@@ -255,8 +276,10 @@ pub(crate) fn forward<T: Elem>(g: &Geom, x: &[T], w: &[T]) -> Vec<T> {
 
 /// grad_x[n] = col2im(W^T[k][o] * dY_n[o][p]).
 pub(crate) fn grad_input<T: Elem>(g: &Geom, dy: &[T], w: &[T]) -> Vec<T> {
-    if batched_layout(g) {
-        return grad_input_batched(g, dy, w);
+    match layout(g) {
+        ConvStrategy::Batched => return grad_input_batched(g, dy, w),
+        ConvStrategy::Pairs => return conv_pairs::grad_input(g, dy, w),
+        _ => {}
     }
     let (k, p, img_len) = (g.k(), g.p(), g.c * g.h * g.w);
     let mut dx = vec![T::ZERO; g.n * img_len];
@@ -294,8 +317,10 @@ pub(crate) fn grad_input<T: Elem>(g: &Geom, dy: &[T], w: &[T]) -> Vec<T> {
 /// grad_w[o][k] = sum_n dY_n[o][p] * col_n^T[p][k]; each thread sums its share of the batch into
 /// its own buffer, and the buffers are added at the end (so no locking on the shared result).
 pub(crate) fn grad_weight<T: Elem>(g: &Geom, x: &[T], dy: &[T]) -> Vec<T> {
-    if batched_layout(g) {
-        return grad_weight_batched(g, x, dy);
+    match layout(g) {
+        ConvStrategy::Batched => return grad_weight_batched(g, x, dy),
+        ConvStrategy::Pairs => return conv_pairs::grad_weight(g, x, dy),
+        _ => {}
     }
     let (k, p, img_len) = (g.k(), g.p(), g.c * g.h * g.w);
     let batched = split_over_batch(g.n);

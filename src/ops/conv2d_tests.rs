@@ -24,8 +24,9 @@ type Case = (
 /// Odd shapes on purpose: batch 1 (threads inside gemm) and batch >= 2 (threads across images),
 /// non-square 7x5 images, 3->5 and 8->13 channels, strides 1 and 2, padding 0 and 1, a
 /// non-square kernel, a 1x1 kernel, and a 5x5 stride-2 kernel (whose unfolding reads the input's
-/// stride phases, as the 7x7 stem's does).
-const CASES: [Case; 8] = [
+/// stride phases, as the 7x7 stem's does); and tiny maps, which `Auto` runs by pixel pairs: a
+/// 2x2 map (3x3 kernel, padding 1), a 2x1 map by a 1x1 kernel, and a 4x3 map to 2x2 with stride 2.
+const CASES: [Case; 11] = [
     (1, 3, 7, 5, 5, 3, 3, 1, 0),
     (1, 3, 7, 5, 5, 3, 3, 2, 1),
     (2, 8, 7, 5, 13, 3, 3, 1, 1),
@@ -34,6 +35,9 @@ const CASES: [Case; 8] = [
     (2, 3, 6, 5, 4, 2, 3, 2, 1),
     (3, 8, 7, 5, 13, 1, 1, 1, 0),
     (2, 3, 9, 8, 4, 5, 5, 2, 2),
+    (3, 5, 2, 2, 7, 3, 3, 1, 1),
+    (1, 4, 2, 1, 3, 1, 1, 1, 0),
+    (2, 3, 4, 3, 5, 3, 3, 2, 1),
 ];
 
 fn inputs(case: Case, dtype: DType) -> Result<(Tensor, Tensor)> {
@@ -63,7 +67,11 @@ fn grads(conv: ConvFn, case: Case, dtype: DType) -> Result<[Tensor; 4]> {
 
 #[test]
 fn fast_forward_matches_plain_candle_on_odd_shapes() -> Result<()> {
-    for strategy in [ConvStrategy::PerImage, ConvStrategy::Batched] {
+    for strategy in [
+        ConvStrategy::PerImage,
+        ConvStrategy::Batched,
+        ConvStrategy::Pairs,
+    ] {
         set_conv_strategy(strategy);
         for (dtype, tol) in [(DType::F32, 1e-4), (DType::F64, 1e-12)] {
             for case in CASES {
@@ -84,7 +92,11 @@ fn fast_forward_matches_plain_candle_on_odd_shapes() -> Result<()> {
 
 #[test]
 fn fast_gradients_match_plain_candle_gradients() -> Result<()> {
-    for strategy in [ConvStrategy::PerImage, ConvStrategy::Batched] {
+    for strategy in [
+        ConvStrategy::PerImage,
+        ConvStrategy::Batched,
+        ConvStrategy::Pairs,
+    ] {
         set_conv_strategy(strategy);
         for (dtype, tol) in [(DType::F32, 1e-4), (DType::F64, 1e-12)] {
             for case in CASES {

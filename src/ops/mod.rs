@@ -4,6 +4,7 @@
 mod conv2d;
 #[cfg(test)]
 mod conv2d_tests;
+mod conv_pairs;
 mod cue_l1;
 mod eltwise;
 mod group_norm;
@@ -18,7 +19,7 @@ mod ssim;
 mod test_util;
 mod warp;
 
-pub use conv2d::{set_conv_strategy, ConvStrategy, AUTO_MIN_PIXELS};
+pub use conv2d::{set_conv_strategy, ConvStrategy, AUTO_MIN_PIXELS, AUTO_PAIRS_MAX_PIXELS};
 pub use cue_l1::{cue_l1_fast, cue_l1_plain, CueL1};
 pub use lstm::{
     lstm_pointwise_fast, lstm_pointwise_plain, lstm_sequence_fast, lstm_sequence_plain,

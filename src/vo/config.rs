@@ -30,6 +30,12 @@ pub struct TrainConfig {
     /// The learning rate is multiplied by `lr_decay` for the last `lr_decay_last_epochs` epochs.
     pub lr_decay_last_epochs: usize,
     pub lr_decay: f64,
+    /// Not in the paper: a factor on the learning rate of the pose head's last layer (the
+    /// `head_*` parameters: CP-Net's three bin layers, or the regression head's). Under Adam every
+    /// weight moves by about lr per step, and CP-Net's expectation turns a coordinated move of
+    /// its 51-81 logits into a pose change about |v - E| / 0.01 (~12x) larger than the regression
+    /// head's 0.01-scaled output does, so the same lr drives the LM head much harder.
+    pub head_lr_scale: f64,
     pub seed: u64,
     /// Steps between checkpoints (and at every epoch end).
     pub checkpoint_every: usize,
@@ -51,6 +57,7 @@ impl Default for TrainConfig {
             epochs: 20,
             lr_decay_last_epochs: 5,
             lr_decay: 0.1,
+            head_lr_scale: 1.0,
             seed: 0,
             checkpoint_every: 200,
             samples_per_epoch: None,
@@ -96,6 +103,10 @@ impl VoConfig {
         anyhow::ensure!(t.batch >= 1, "train.batch must be at least 1");
         anyhow::ensure!(t.epochs >= 1, "train.epochs must be at least 1");
         anyhow::ensure!(t.lr > 0.0 && t.lr.is_finite(), "train.lr must be positive");
+        anyhow::ensure!(
+            t.head_lr_scale > 0.0 && t.head_lr_scale.is_finite(),
+            "train.head_lr_scale must be positive"
+        );
         anyhow::ensure!(
             t.checkpoint_every >= 1,
             "train.checkpoint_every must be at least 1"
@@ -170,6 +181,20 @@ mod tests {
             assert_eq!(c.train.epochs, cpu.train.epochs, "{}", p.display());
         }
         paths.extend(ablations);
+        // Experiments: the CPU profile with one change each, parsed and round-tripped like the rest.
+        let experiments = listing("experiments");
+        assert!(!experiments.is_empty());
+        for p in &experiments {
+            let c = VoConfig::load(p).unwrap();
+            assert_eq!(c.train.epochs, cpu.train.epochs, "{}", p.display());
+            assert_ne!(
+                c.out,
+                cpu.out,
+                "{} writes over the CPU profile's run",
+                p.display()
+            );
+        }
+        paths.extend(experiments);
         for p in paths {
             let c = VoConfig::load(&p).unwrap();
             let name = p.file_name().unwrap().to_string_lossy().to_string();

@@ -36,7 +36,11 @@ pub struct LossConfig {
     /// CP-Net only, not in the paper (0 = off): the floor, in bins, under the standard deviation
     /// of each LM probability volume (see `volume_floor_penalty`).
     pub volume_std_floor_bins: f64,
-    /// The weight of that floor's hinge.
+    /// CP-Net only, not in the paper (0 = off): a ceiling, in bins, over the same standard
+    /// deviation, so that the volumes carry the step's uncertainty instead of staying near
+    /// uniform over the whole bin range (see `volume_spread_penalty`).
+    pub volume_std_ceiling_bins: f64,
+    /// The weight of the floor's and the ceiling's hinges.
     pub volume_std_weight: f64,
 }
 
@@ -54,32 +58,53 @@ impl Default for LossConfig {
             edge_sigma: 1.0,
             scales: 1,
             volume_std_floor_bins: 0.0,
+            volume_std_ceiling_bins: 0.0,
             volume_std_weight: 0.0,
         }
     }
 }
 
-/// A hinge on the log standard deviation of each LM probability volume below `floor_bins` bin
-/// steps: mean over rows, summed over the three volumes, times `weight`. Without labels, a volume
-/// can settle on one wrong bin for a whole class of inputs (seen: a seed that learned right turns
-/// at a tenth of their size, its yaw volume 0.003 rad wide). Its expectation then hardly moves,
-/// since d E / d l_k = p_k (v_k - E) shrinks with the spread, while d log(sigma) / d l_k =
-/// p_k ((v_k - E)^2 - sigma^2) / (2 sigma^2) does not; so the hinge widens such a volume again
-/// and the reprojection loss can move it. Above the floor it is exactly zero, and the
-/// expectation can take any value inside the range at any spread, so it does not bias the pose.
-pub fn volume_floor_penalty(
+/// Hinges on the log standard deviation of each LM probability volume: below `floor_bins` bin
+/// steps and (when `ceiling_bins` > 0) above `ceiling_bins`; mean over rows, summed over the
+/// three volumes, times `weight`.
+///
+/// The floor: without labels, a volume can settle on one wrong bin for a whole class of inputs
+/// (seen: a seed that learned right turns at a tenth of their size, its yaw volume 0.003 rad
+/// wide). Its expectation then hardly moves, since d E / d l_k = p_k (v_k - E) shrinks with the
+/// spread, while d log(sigma) / d l_k = p_k ((v_k - E)^2 - sigma^2) / (2 sigma^2) does not; so
+/// the hinge widens such a volume again and the reprojection loss can move it.
+///
+/// The ceiling: trained with the floor alone, the volumes stay nearly uniform over the whole
+/// range (forward steps: 0.12 m lateral std of a possible 0.14), the pose a fragile balance of
+/// far bins. Above the ceiling the gradient p_k ((v_k - E)^2 - sigma^2) takes mass from the
+/// tails and gives it to the bins near the volume's own expectation: it sharpens the volume
+/// where it stands. On a volume off the range's centre the longer tail loses more, so the
+/// expectation also drifts away from it (in the test below by 0.4 of the std's fall); the
+/// reprojection loss holds the pose against that, and it stops once the volume is under the
+/// ceiling.
+///
+/// Between the two the penalty and its gradient are exactly zero, and the expectation can take
+/// any value inside the range at any spread, so a trained volume between them has no bias from
+/// either hinge.
+pub fn volume_spread_penalty(
     logits: &[Tensor; 3],
     bins: &crate::vo::net::BinSet,
     floor_bins: f64,
+    ceiling_bins: f64,
     weight: f64,
 ) -> Result<Tensor> {
     let vars = crate::vo::net::volume_variances(logits, bins)?;
     let mut total: Option<Tensor> = None;
     for (var, b) in vars.iter().zip([&bins.lateral, &bins.forward, &bins.yaw]) {
         let log_sd = ((var + 1e-12)?.log()? * 0.5)?;
-        let hinge = (log_sd.neg()? + (floor_bins * b.step() as f64).ln())?
+        let step = b.step() as f64;
+        let mut hinge = (log_sd.neg()? + (floor_bins * step).ln())?
             .relu()?
             .mean_all()?;
+        if ceiling_bins > 0.0 {
+            let over = (log_sd - (ceiling_bins * step).ln())?.relu()?.mean_all()?;
+            hinge = (hinge + over)?;
+        }
         total = Some(match total {
             None => hinge,
             Some(t) => (t + hinge)?,
@@ -290,7 +315,7 @@ mod tests {
             zeros(bins.forward.n),
             zeros(bins.yaw.n),
         ];
-        let p = volume_floor_penalty(&wide, &bins, 2.0, 1.0).unwrap();
+        let p = volume_spread_penalty(&wide, &bins, 2.0, 0.0, 1.0).unwrap();
         assert_eq!(p.to_scalar::<f64>().unwrap(), 0.0);
 
         // Yaw settled on bin 40 (0 rad): a logit gap of 16 leaves each other bin ~1e-7 of the
@@ -304,7 +329,7 @@ mod tests {
             one_row(bins.forward.n),
             yaw.as_tensor().clone(),
         ];
-        let pen = volume_floor_penalty(&logits, &bins, 2.0, 1.0).unwrap();
+        let pen = volume_spread_penalty(&logits, &bins, 2.0, 0.0, 1.0).unwrap();
         // The std is far below 2 bins (0.02 rad): the hinge is log(0.02 / std) > 1.
         assert!(pen.to_scalar::<f64>().unwrap() > 1.0);
         let g_pen = pen.backward().unwrap();
@@ -325,5 +350,78 @@ mod tests {
         );
         assert!(g_pen > 0.1, "floor gradient {g_pen}");
         assert!(g_e < 1e-4, "expectation gradient {g_e}");
+    }
+
+    /// The ceiling is zero on volumes narrower than it and positive on a nearly uniform one,
+    /// whose gradient then sharpens the volume where it stands: one descent step lowers its std
+    /// by more than 10% and moves its expectation by less than half as much as the std falls.
+    #[test]
+    fn volume_ceiling_sharpens_wide_volumes_around_their_expectation() {
+        use crate::vo::net::{lm_expectation, BinSet};
+        use candle_core::{DType, Var};
+        let dev = Device::Cpu;
+        let bins = BinSet::default();
+        // Yaw: a Gaussian bump 4 bins wide around bin 50 (0.1 rad); the others uniform.
+        let bump: Vec<f64> = (0..bins.yaw.n)
+            .map(|k| -0.5 * ((k as f64 - 50.0) / 4.0).powi(2))
+            .collect();
+        let row = |v: Vec<f64>| Tensor::from_vec(v.clone(), (1, v.len()), &dev).unwrap();
+        let narrow = [
+            row(bump[..bins.lateral.n].to_vec()),
+            row(bump[..bins.forward.n].to_vec()),
+            row(bump.clone()),
+        ];
+        // Lateral and forward bumps sit at bin 50 of 51: one-sided, narrower still.
+        let p = volume_spread_penalty(&narrow, &bins, 0.0, 8.0, 1.0).unwrap();
+        assert_eq!(p.to_scalar::<f64>().unwrap(), 0.0);
+
+        // A tilted, nearly uniform yaw volume: wide, its expectation off centre.
+        let tilt: Vec<f64> = (0..bins.yaw.n).map(|k| 0.02 * k as f64).collect();
+        let yaw = Var::from_vec(tilt.clone(), (1, bins.yaw.n), &dev).unwrap();
+        let logits = [
+            row(vec![0.0; bins.lateral.n]),
+            row(vec![0.0; bins.forward.n]),
+            yaw.as_tensor().clone(),
+        ];
+        let pen = volume_spread_penalty(&logits, &bins, 0.0, 8.0, 1.0).unwrap();
+        assert!(pen.to_scalar::<f64>().unwrap() > 0.5);
+        let g = pen
+            .backward()
+            .unwrap()
+            .get(&yaw)
+            .unwrap()
+            .to_vec2::<f64>()
+            .unwrap()[0]
+            .clone();
+        // One gradient-descent step: the std falls; the expectation moves less than the std does.
+        let vals = Tensor::from_vec(bins.yaw.values(), (1, bins.yaw.n), &dev)
+            .unwrap()
+            .to_dtype(DType::F64)
+            .unwrap();
+        let stats = |l: &[f64]| {
+            let t = row(l.to_vec());
+            let e = lm_expectation(&t, &vals).unwrap().sum_all().unwrap();
+            let e = e.to_scalar::<f64>().unwrap();
+            let flat = [
+                row(vec![0.0; bins.lateral.n]),
+                row(vec![0.0; bins.forward.n]),
+                t,
+            ];
+            let sd = crate::vo::net::volume_variances(&flat, &bins).unwrap()[2]
+                .sum_all()
+                .unwrap()
+                .to_scalar::<f64>()
+                .unwrap()
+                .sqrt();
+            (e, sd)
+        };
+        let stepped: Vec<f64> = tilt.iter().zip(&g).map(|(l, g)| l - 100.0 * g).collect();
+        let (e0, sd0) = stats(&tilt);
+        let (e1, sd1) = stats(&stepped);
+        assert!(sd1 < 0.9 * sd0, "std {sd0} -> {sd1}");
+        assert!(
+            (e1 - e0).abs() < 0.5 * (sd0 - sd1),
+            "expectation {e0} -> {e1}"
+        );
     }
 }

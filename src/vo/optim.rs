@@ -2,7 +2,8 @@
 //! bench uses) and a state that is saved with each checkpoint, so a resumed run continues exactly.
 
 use anyhow::{Context, Result};
-use candle_core::{Tensor, Var};
+use candle_core::{CpuStorage, InplaceOp2, InplaceOp3, Layout, Tensor, Var};
+use rayon::prelude::*;
 use serde::{Deserialize, Serialize};
 use std::collections::HashMap;
 use std::path::Path;
@@ -24,6 +25,8 @@ pub struct Optimizer {
     /// First and second moment per parameter (RMSprop uses only the second).
     m: Vec<Tensor>,
     v: Vec<Tensor>,
+    /// Per parameter, the factor on the step's learning rate (1 unless `scale_lr` set it).
+    lr_scale: Vec<f64>,
     pub steps: u64,
 }
 
@@ -39,13 +42,25 @@ impl Optimizer {
             .iter()
             .map(|(_, p)| zeros(p))
             .collect::<candle_core::Result<_>>()?;
+        let lr_scale = vec![1.0; params.len()];
         Ok(Self {
             kind,
             params,
             m,
             v,
+            lr_scale,
             steps: 0,
         })
+    }
+
+    /// Multiplies the learning rate of the parameters whose name `pick` accepts by `scale`
+    /// (a parameter group, as in PyTorch). Not saved with the state: it comes from the config.
+    pub fn scale_lr(&mut self, pick: impl Fn(&str) -> bool, scale: f64) {
+        for ((name, _), s) in self.params.iter().zip(&mut self.lr_scale) {
+            if pick(name) {
+                *s *= scale;
+            }
+        }
     }
 
     /// One update with learning rate `lr` from the gradients of `loss`.
@@ -60,7 +75,9 @@ impl Optimizer {
     pub fn step(&mut self, grads: &candle_core::backprop::GradStore, lr: f64) -> Result<()> {
         self.steps += 1;
         let t = self.steps as i32;
+        let base = lr;
         for i in 0..self.params.len() {
+            let lr = base * self.lr_scale[i];
             let p = self.params[i].1.clone();
             let Some(g) = grads.get(p.as_tensor()) else {
                 continue;
@@ -93,43 +110,41 @@ impl Optimizer {
         Ok(())
     }
 
-    /// The update of parameter `i` in one pass over plain f32 slices: the tensor path's rule,
-    /// f32 per element, with the bias corrections computed once per step in f64.
+    /// The update of parameter `i` in place on plain f32 slices: the tensor path's rule, f32 per
+    /// element, with the bias corrections computed once per step in f64. Three passes (first
+    /// moment, second moment, parameter), each over chunks spread on the rayon pool, and nothing
+    /// allocated or copied: the moments and the parameter are updated in their own storage.
     fn fused_step_f32(&mut self, i: usize, g: &Tensor, lr: f64) -> Result<()> {
-        let p = &self.params[i].1;
-        let shape = p.shape().clone();
-        let flat = |t: &Tensor| -> Result<Vec<f32>> { Ok(t.flatten_all()?.to_vec1::<f32>()?) };
-        let (g, mut w) = (
-            flat(&g.to_dtype(candle_core::DType::F32)?)?,
-            flat(p.as_tensor())?,
-        );
-        let mut v = flat(&self.v[i])?;
-        let dev = p.device().clone();
+        let p = self.params[i].1.as_tensor();
+        let g = g.to_dtype(candle_core::DType::F32)?.contiguous()?;
         match self.kind {
             OptimizerKind::RmsProp => {
-                let (alpha, eps, lr) = (0.99f32, 1e-8f32, lr as f32);
-                for ((w, v), g) in w.iter_mut().zip(&mut v).zip(&g) {
-                    *v = alpha * *v + (1.0 - alpha) * g * g;
-                    *w -= lr * (g / (v.sqrt() + eps));
-                }
+                self.v[i].inplace_op2(&g, &InPlace::SecondMoment(0.99))?;
+                p.inplace_op3(
+                    &g,
+                    &self.v[i],
+                    &InPlace::RmsPropUpdate {
+                        lr: lr as f32,
+                        eps: 1e-8,
+                    },
+                )?;
             }
             OptimizerKind::Adam => {
                 let t = self.steps as i32;
-                let (b1, b2, eps) = (0.9f32, 0.999f32, 1e-8f32);
-                let c1 = (1.0 - 0.9f64.powi(t)) as f32;
-                let c2 = (1.0 - 0.999f64.powi(t)) as f32;
-                let lr = lr as f32;
-                let mut m = flat(&self.m[i])?;
-                for (((w, m), v), g) in w.iter_mut().zip(&mut m).zip(&mut v).zip(&g) {
-                    *m = b1 * *m + (1.0 - b1) * g;
-                    *v = b2 * *v + (1.0 - b2) * g * g;
-                    *w -= lr * ((*m / c1) / ((*v / c2).sqrt() + eps));
-                }
-                self.m[i] = Tensor::from_vec(m, shape.clone(), &dev)?;
+                self.m[i].inplace_op2(&g, &InPlace::FirstMoment(0.9))?;
+                self.v[i].inplace_op2(&g, &InPlace::SecondMoment(0.999))?;
+                p.inplace_op3(
+                    &self.m[i],
+                    &self.v[i],
+                    &InPlace::AdamUpdate {
+                        lr: lr as f32,
+                        c1: (1.0 - 0.9f64.powi(t)) as f32,
+                        c2: (1.0 - 0.999f64.powi(t)) as f32,
+                        eps: 1e-8,
+                    },
+                )?;
             }
         }
-        self.v[i] = Tensor::from_vec(v, shape.clone(), &dev)?;
-        p.set(&Tensor::from_vec(w, shape, &dev)?)?;
         Ok(())
     }
 
@@ -171,6 +186,114 @@ impl Optimizer {
             .with_context(|| format!("{}: no step count", path.display()))?;
         // u32 since this version; older state files stored an f32.
         self.steps = s.to_dtype(candle_core::DType::F64)?.to_vec1::<f64>()?[0] as u64;
+        Ok(())
+    }
+}
+
+/// The in-place passes of the fused f32 update (see `Optimizer::fused_step_f32`).
+enum InPlace {
+    /// m = b1 m + (1 - b1) g, on m with source g.
+    FirstMoment(f32),
+    /// v = b2 v + (1 - b2) g^2, on v with source g.
+    SecondMoment(f32),
+    /// w -= lr (m / c1) / (sqrt(v / c2) + eps), on w with sources m, v.
+    AdamUpdate { lr: f32, c1: f32, c2: f32, eps: f32 },
+    /// w -= lr g / (sqrt(v) + eps), on w with sources g, v.
+    RmsPropUpdate { lr: f32, eps: f32 },
+}
+
+/// Entries per task of the passes: large enough that the pool's overhead is small, small
+/// enough that the 2 MB-per-core caches hold a chunk of every operand.
+const CHUNK: usize = 1 << 14;
+
+/// The f32 slice of a contiguous storage, or an error naming the pass.
+fn f32_slice<'a>(s: &'a CpuStorage, l: &Layout, what: &str) -> candle_core::Result<&'a [f32]> {
+    let (CpuStorage::F32(v), Some((a, b))) = (s, l.contiguous_offsets()) else {
+        candle_core::bail!("{what}: wants contiguous f32 storage")
+    };
+    Ok(&v[a..b])
+}
+
+fn f32_slice_mut<'a>(
+    s: &'a mut CpuStorage,
+    l: &Layout,
+    what: &str,
+) -> candle_core::Result<&'a mut [f32]> {
+    let (CpuStorage::F32(v), Some((a, b))) = (s, l.contiguous_offsets()) else {
+        candle_core::bail!("{what}: wants contiguous f32 storage")
+    };
+    Ok(&mut v[a..b])
+}
+
+fn same_len(lens: &[usize], what: &str) -> candle_core::Result<()> {
+    if lens.iter().any(|&n| n != lens[0]) {
+        candle_core::bail!("{what}: operands of lengths {lens:?}")
+    }
+    Ok(())
+}
+
+impl InplaceOp2 for InPlace {
+    fn name(&self) -> &'static str {
+        "optimiser-moment"
+    }
+    fn cpu_fwd(
+        &self,
+        s1: &mut CpuStorage,
+        l1: &Layout,
+        s2: &CpuStorage,
+        l2: &Layout,
+    ) -> candle_core::Result<()> {
+        const NAME: &str = "optimiser-moment";
+        let dst = f32_slice_mut(s1, l1, NAME)?;
+        let g = f32_slice(s2, l2, NAME)?;
+        same_len(&[dst.len(), g.len()], NAME)?;
+        let (b, square) = match *self {
+            InPlace::FirstMoment(b) => (b, false),
+            InPlace::SecondMoment(b) => (b, true),
+            _ => candle_core::bail!("{NAME}: not a moment pass"),
+        };
+        dst.par_chunks_mut(CHUNK)
+            .zip(g.par_chunks(CHUNK))
+            .for_each(|(d, g)| {
+                for (d, &g) in d.iter_mut().zip(g) {
+                    *d = b * *d + (1.0 - b) * if square { g * g } else { g };
+                }
+            });
+        Ok(())
+    }
+}
+
+impl InplaceOp3 for InPlace {
+    fn name(&self) -> &'static str {
+        "optimiser-update"
+    }
+    fn cpu_fwd(
+        &self,
+        s1: &mut CpuStorage,
+        l1: &Layout,
+        s2: &CpuStorage,
+        l2: &Layout,
+        s3: &CpuStorage,
+        l3: &Layout,
+    ) -> candle_core::Result<()> {
+        const NAME: &str = "optimiser-update";
+        let w = f32_slice_mut(s1, l1, NAME)?;
+        let a = f32_slice(s2, l2, NAME)?;
+        let v = f32_slice(s3, l3, NAME)?;
+        same_len(&[w.len(), a.len(), v.len()], NAME)?;
+        // `a` is m (Adam) or g (RMSprop); the bias corrections are 1 for RMSprop.
+        let (lr, c1, c2, eps) = match *self {
+            InPlace::AdamUpdate { lr, c1, c2, eps } => (lr, c1, c2, eps),
+            InPlace::RmsPropUpdate { lr, eps } => (lr, 1.0, 1.0, eps),
+            _ => candle_core::bail!("{NAME}: not an update pass"),
+        };
+        w.par_chunks_mut(CHUNK)
+            .zip(a.par_chunks(CHUNK).zip(v.par_chunks(CHUNK)))
+            .for_each(|(w, (a, v))| {
+                for ((w, a), v) in w.iter_mut().zip(a).zip(v) {
+                    *w -= lr * ((*a / c1) / ((*v / c2).sqrt() + eps));
+                }
+            });
         Ok(())
     }
 }
@@ -261,6 +384,41 @@ mod tests {
                 a.iter().zip(&init).any(|(x, y)| (x - y).abs() > 0.1),
                 "{kind:?} moved"
             );
+        }
+    }
+
+    /// A scaled parameter group moves by the scale times what it moves unscaled (RMSprop's
+    /// first step is the same size whatever the gradient, so the ratio is exact), and the other
+    /// parameters are untouched by the scale.
+    #[test]
+    fn scaled_group_takes_scaled_steps() {
+        let dev = Device::Cpu;
+        for kind in [OptimizerKind::RmsProp, OptimizerKind::Adam] {
+            let step = |scale: f64| -> (f32, f32) {
+                let a = Var::from_tensor(&Tensor::new(&[1.0f32], &dev).unwrap()).unwrap();
+                let b = Var::from_tensor(&Tensor::new(&[1.0f32], &dev).unwrap()).unwrap();
+                let mut o = Optimizer::new(
+                    kind,
+                    vec![("head_x".into(), a.clone()), ("trunk".into(), b.clone())],
+                )
+                .unwrap();
+                o.scale_lr(|n| n.starts_with("head_"), scale);
+                let l = (a.as_tensor().sqr().unwrap() + b.as_tensor().sqr().unwrap())
+                    .unwrap()
+                    .sum_all()
+                    .unwrap();
+                o.backward_step(&l, 0.01).unwrap();
+                let v = |x: &Var| 1.0 - x.as_tensor().to_vec1::<f32>().unwrap()[0];
+                (v(&a), v(&b))
+            };
+            let (full_a, full_b) = step(1.0);
+            let (tenth_a, tenth_b) = step(0.1);
+            assert!(full_a > 0.0);
+            assert!(
+                (tenth_a / full_a - 0.1).abs() < 1e-3,
+                "{kind:?}: {tenth_a} vs {full_a}"
+            );
+            assert_eq!(tenth_b, full_b, "{kind:?}");
         }
     }
 }

@@ -10,7 +10,7 @@
 use super::config::{Supervision, VoConfig};
 use super::data::{make_batch, Batch, VoData};
 use super::geometry::{MotionBatch, PixelRays};
-use super::loss::{cue_pyramid, reprojection_loss, volume_floor_penalty, LossConfig, Source};
+use super::loss::{cue_pyramid, reprojection_loss, volume_spread_penalty, LossConfig, Source};
 use super::net::{CpNet, NetConfig};
 use super::optim::Optimizer;
 use crate::dataset::format::write_atomic;
@@ -135,15 +135,18 @@ pub fn step_loss(
             stats.loss = loss.to_dtype(DType::F32)?.to_scalar::<f32>()?;
             let loss = match &out.logits {
                 Some(logits)
-                    if loss_cfg.volume_std_weight > 0.0 && loss_cfg.volume_std_floor_bins > 0.0 =>
+                    if loss_cfg.volume_std_weight > 0.0
+                        && (loss_cfg.volume_std_floor_bins > 0.0
+                            || loss_cfg.volume_std_ceiling_bins > 0.0) =>
                 {
-                    let floor = volume_floor_penalty(
+                    let spread = volume_spread_penalty(
                         logits,
                         &net.cfg.bins,
                         loss_cfg.volume_std_floor_bins,
+                        loss_cfg.volume_std_ceiling_bins,
                         loss_cfg.volume_std_weight,
                     )?;
-                    (loss + floor)?
+                    (loss + spread)?
                 }
                 _ => loss,
             };
@@ -360,6 +363,7 @@ pub fn run(cfg: &VoConfig, opts: &RunOptions) -> Result<RunSummary> {
         .map(|(k, v)| (k.clone(), v.clone()))
         .collect();
     let mut opt = Optimizer::new(cfg.train.optimizer, params)?;
+    opt.scale_lr(|name| name.starts_with("head_"), cfg.train.head_lr_scale);
     let mut vm = vm;
     let mut state = RunState::default();
     if let Some(s) = previous {

@@ -50,7 +50,7 @@ enum Cmd {
         /// train-step: every convolution shape on its own row).
         #[arg(long)]
         detail: bool,
-        /// train-step: the fast convolution's layout, auto, per-image or batched.
+        /// train-step: the fast convolution's layout: auto, per-image, batched or pairs.
         #[arg(long, default_value = "auto")]
         conv: String,
         /// lstm: hidden size (the AIM's is 256).
@@ -86,7 +86,8 @@ fn main() -> Result<()> {
                     "auto" => uvonav::ops::ConvStrategy::Auto,
                     "per-image" => uvonav::ops::ConvStrategy::PerImage,
                     "batched" => uvonav::ops::ConvStrategy::Batched,
-                    other => bail!("--conv: '{other}' (known: auto, per-image, batched)"),
+                    "pairs" => uvonav::ops::ConvStrategy::Pairs,
+                    other => bail!("--conv: '{other}' (known: auto, per-image, batched, pairs)"),
                 });
                 train_step::bench(res, width, batch, plain, seconds, detail)
             }

@@ -167,6 +167,8 @@ fn op_table(calls: &[OpCall], seconds: f64, detail: bool) -> Result<()> {
         |d: &[usize]| -> Result<Var> { Ok(Var::from_tensor(&Tensor::randn(0f32, 1.0, d, &dev)?)?) };
     let mut rows: Vec<(&str, usize, f64, f64)> = Vec::new();
     let mut shapes: Vec<(String, usize, f64, f64)> = Vec::new();
+    // Per shape: ms of forward, weight gradient, input gradient (`detail` only).
+    let mut passes: Vec<(String, [f64; 3])> = Vec::new();
     let mut add = |kind: &'static str, t: f64, flops: f64| tally(&mut rows, kind, t, flops);
     for c in calls {
         match c {
@@ -188,6 +190,27 @@ fn op_table(calls: &[OpCall], seconds: f64, detail: bool) -> Result<()> {
                     "{}x{}x{}x{} * {}x{}x{}x{} /{s} p{p}",
                     x[0], x[1], x[2], x[3], w[0], w[1], w[2], w[3]
                 );
+                if detail {
+                    // The passes apart: forward alone, then forward + the weight gradient alone
+                    // (an untracked input skips its gradient), the input gradient the rest.
+                    let fwd = time(&|| {
+                        ops::conv2d(xv.as_tensor(), wv.as_tensor(), s, p)?;
+                        Ok(())
+                    })?;
+                    let xt = xv.as_tensor().detach();
+                    let fw = time(&|| {
+                        ops::conv2d(&xt, wv.as_tensor(), s, p)?
+                            .sum_all()?
+                            .backward()?;
+                        Ok(())
+                    })?;
+                    let at = passes.iter().position(|q: &(String, [f64; 3])| q.0 == key);
+                    let add = [fwd, (fw - fwd).max(0.0), (t - fw).max(0.0)];
+                    match at {
+                        Some(i) => (0..3).for_each(|k| passes[i].1[k] += add[k]),
+                        None => passes.push((key.clone(), add)),
+                    }
+                }
                 tally(&mut shapes, key, t, flops);
             }
             OpCall::GroupNorm { x, groups, relu } => {
@@ -253,9 +276,27 @@ fn op_table(calls: &[OpCall], seconds: f64, detail: bool) -> Result<()> {
         println!("  {k:<44} {n:5} {:10.2} {g}", t * 1e3);
     }
     if detail {
-        println!("  conv2d by shape (x * w /stride pad)             calls   total ms   GFLOP/s");
+        println!(
+            "  conv2d by shape (x * w /stride pad)             calls   total ms   GFLOP/s   (ms per pass)"
+        );
         for (k, n, t, f) in shapes {
-            println!("  {k:<44} {n:5} {:10.2} {:8.1}", t * 1e3, f / t / 1e9);
+            let split = passes
+                .iter()
+                .find(|q| q.0 == k)
+                .map(|q| {
+                    format!(
+                        "   fwd {:6.2}  grad w {:6.2}  grad x {:6.2}",
+                        q.1[0] * 1e3,
+                        q.1[1] * 1e3,
+                        q.1[2] * 1e3
+                    )
+                })
+                .unwrap_or_default();
+            println!(
+                "  {k:<44} {n:5} {:10.2} {:8.1}{split}",
+                t * 1e3,
+                f / t / 1e9
+            );
         }
     }
     println!("  machine limit: about 128 GFLOP/s single precision (2 AVX2+FMA cores at ~2 GHz)");

@@ -1,0 +1,187 @@
+//! The fast convolution on tiny maps (ResNet18's last two stages: 4x4 and 2x2 maps at 64x64
+//! frames, 4x4 at 128x128), as one small product per (output pixel, input pixel) pair instead of
+//! an unfolding.
+//!
+//! On a 2x2 map a 3x3 kernel with padding 1 reads the padding in 5 of its 9 taps (on a 4x4 map
+//! in 11 of 36), so that much of im2col's multiplications are by zero. Here the batch rides in the products' columns: for
+//! each output pixel i and each input pixel j that a tap t links, y_i [o][n] += W_t [o][c] x_j
+//! [c][n], with x and y transposed once to pixel-major [pixel][channel][image] so every operand
+//! is a plain row-major matrix. The three passes spread over output pixels, input pixels and
+//! taps respectively, so threads write disjoint blocks and none synchronises inside `gemm`.
+
+use super::im2col::{matmul, Elem, Geom};
+use gemm::Parallelism;
+use rayon::prelude::*;
+
+/// (output pixel, input pixel, tap) for every tap that reads inside the image.
+fn pairs(g: &Geom) -> Vec<Pair> {
+    let mut v = Vec::new();
+    for oy in 0..g.oh {
+        for ox in 0..g.ow {
+            for ki in 0..g.kh {
+                for kj in 0..g.kw {
+                    let iy = (oy * g.stride + ki) as isize - g.pad as isize;
+                    let ix = (ox * g.stride + kj) as isize - g.pad as isize;
+                    if (0..g.h as isize).contains(&iy) && (0..g.w as isize).contains(&ix) {
+                        let j = iy as usize * g.w + ix as usize;
+                        v.push((oy * g.ow + ox, j, ki * g.kw + kj));
+                    }
+                }
+            }
+        }
+    }
+    v
+}
+
+/// a[n][ch][pix] -> [pix][ch][n].
+fn to_pixel_major<T: Elem>(a: &[T], n: usize, ch: usize, pix: usize) -> Vec<T> {
+    let mut t = vec![T::ZERO; a.len()];
+    t.par_chunks_mut(ch * n).enumerate().for_each(|(p, blk)| {
+        for c in 0..ch {
+            for img in 0..n {
+                blk[c * n + img] = a[(img * ch + c) * pix + p];
+            }
+        }
+    });
+    t
+}
+
+/// [pix][ch][n] -> a[n][ch][pix].
+fn from_pixel_major<T: Elem>(t: &[T], n: usize, ch: usize, pix: usize) -> Vec<T> {
+    let mut a = vec![T::ZERO; t.len()];
+    a.par_chunks_mut(ch * pix)
+        .enumerate()
+        .for_each(|(img, blk)| {
+            for c in 0..ch {
+                for p in 0..pix {
+                    blk[c * pix + p] = t[(p * ch + c) * n + img];
+                }
+            }
+        });
+    a
+}
+
+/// Sums `terms` (lhs, rhs) products of shape (m, n, k) into `dst` (m x n, row-major); zeros
+/// when there are none.
+/// One product's operands: (lhs, its (row, column) strides), (rhs, its strides).
+type Term<'a, T> = ((&'a [T], (usize, usize)), (&'a [T], (usize, usize)));
+
+fn sum_products<'a, T: Elem>(
+    (m, n, k): (usize, usize, usize),
+    dst: &mut [T],
+    terms: impl Iterator<Item = Term<'a, T>>,
+) {
+    let mut first = true;
+    for ((lhs, ls), (rhs, rs)) in terms {
+        matmul(
+            (m, n, k),
+            dst,
+            (n, 1),
+            !first,
+            lhs,
+            ls,
+            rhs,
+            rs,
+            Parallelism::None,
+        );
+        first = false;
+    }
+    if first {
+        dst.fill(T::ZERO);
+    }
+}
+
+/// A pixel pair: (output pixel, input pixel, tap).
+type Pair = (usize, usize, usize);
+
+/// Fills each `block`-long chunk b of `out` with the sum of the (m, n, k) products `term(q)` over
+/// the pairs q of `pairs` whose `key(q)` is b; the chunks spread over the threads.
+fn sum_blocks<'a, T: Elem>(
+    out: &mut [T],
+    block: usize,
+    mnk: (usize, usize, usize),
+    pairs: &[Pair],
+    key: impl Fn(&Pair) -> usize + Sync,
+    term: impl Fn(&Pair) -> Term<'a, T> + Sync,
+) {
+    out.par_chunks_mut(block).enumerate().for_each(|(b, dst)| {
+        let terms = pairs.iter().filter(|q| key(q) == b).map(&term);
+        sum_products(mnk, dst, terms)
+    });
+}
+
+/// y[n][o][i] = sum over pairs (i, j, t) of W[o][c][t] x[n][c][j].
+pub(super) fn forward<T: Elem>(g: &Geom, x: &[T], w: &[T]) -> Vec<T> {
+    let (taps, hw, p) = (g.kh * g.kw, g.h * g.w, g.p());
+    let xt = to_pixel_major(x, g.n, g.c, hw);
+    let pr = pairs(g);
+    let mut yt = vec![T::ZERO; p * g.o * g.n];
+    sum_blocks(
+        &mut yt,
+        g.o * g.n,
+        (g.o, g.n, g.c),
+        &pr,
+        |q| q.0,
+        |&(_, j, t)| {
+            (
+                (&w[t..], (g.c * taps, taps)),
+                (&xt[j * g.c * g.n..][..g.c * g.n], (g.n, 1)),
+            )
+        },
+    );
+    from_pixel_major(&yt, g.n, g.o, p)
+}
+
+/// dx[n][c][j] = sum over pairs (i, j, t) of W[o][c][t] dy[n][o][i].
+pub(super) fn grad_input<T: Elem>(g: &Geom, dy: &[T], w: &[T]) -> Vec<T> {
+    let (taps, hw, p) = (g.kh * g.kw, g.h * g.w, g.p());
+    let dyt = to_pixel_major(dy, g.n, g.o, p);
+    let pr = pairs(g);
+    let mut dxt = vec![T::ZERO; hw * g.c * g.n];
+    sum_blocks(
+        &mut dxt,
+        g.c * g.n,
+        (g.c, g.n, g.o),
+        &pr,
+        |q| q.1,
+        |&(i, _, t)| {
+            (
+                // W_t^T: element (c, o) at o * c * taps + c * taps + t.
+                (&w[t..], (taps, g.c * taps)),
+                (&dyt[i * g.o * g.n..][..g.o * g.n], (g.n, 1)),
+            )
+        },
+    );
+    from_pixel_major(&dxt, g.n, g.c, hw)
+}
+
+/// dW[o][c][t] = sum over pairs (i, j, t) and images of dy[n][o][i] x[n][c][j].
+pub(super) fn grad_weight<T: Elem>(g: &Geom, x: &[T], dy: &[T]) -> Vec<T> {
+    let (taps, hw, p) = (g.kh * g.kw, g.h * g.w, g.p());
+    let xt = to_pixel_major(x, g.n, g.c, hw);
+    let dyt = to_pixel_major(dy, g.n, g.o, p);
+    let pr = pairs(g);
+    let mut dwt = vec![T::ZERO; taps * g.o * g.c];
+    sum_blocks(
+        &mut dwt,
+        g.o * g.c,
+        (g.o, g.c, g.n),
+        &pr,
+        |q| q.2,
+        |&(i, j, _)| {
+            (
+                (&dyt[i * g.o * g.n..][..g.o * g.n], (g.n, 1)),
+                // x_j^T: element (n, c) at c * n_images + n.
+                (&xt[j * g.c * g.n..][..g.c * g.n], (1, g.n)),
+            )
+        },
+    );
+    // [t][o][c] -> [o][c][t].
+    let mut dw = vec![T::ZERO; dwt.len()];
+    for t in 0..taps {
+        for oc in 0..g.o * g.c {
+            dw[oc * taps + t] = dwt[t * g.o * g.c + oc];
+        }
+    }
+    dw
+}
