@@ -274,12 +274,43 @@ pub(crate) fn forward<T: Elem>(g: &Geom, x: &[T], w: &[T]) -> Vec<T> {
     y
 }
 
-/// grad_x[n] = col2im(W^T[k][o] * dY_n[o][p]).
+/// For a stride-1 convolution with a square kernel, its input gradient as a forward convolution:
+/// dY (o channels) convolved with the kernel flipped in space and transposed in channels
+/// (W'[c][o][i][j] = W[o][c][kh-1-i][kw-1-j]), padding kh-1-pad. That runs the forward path's
+/// unfolding and product layout instead of a product with the weights' transpose and `col2im`'s
+/// scattered adds. None where it does not apply (stride > 1, a non-square kernel, a padding
+/// wider than the kernel).
+fn transposed_conv<T: Elem>(g: &Geom, w: &[T]) -> Option<(Geom, Vec<T>)> {
+    if g.stride != 1 || g.kh != g.kw || g.pad >= g.kh {
+        return None;
+    }
+    let k = g.kh;
+    let gt = Geom::new((g.n, g.o, g.oh, g.ow), (g.c, g.o, k, k), 1, k - 1 - g.pad)?;
+    debug_assert_eq!((gt.oh, gt.ow), (g.h, g.w));
+    let mut wt = vec![T::ZERO; w.len()];
+    for o in 0..g.o {
+        for c in 0..g.c {
+            for i in 0..k {
+                for j in 0..k {
+                    wt[((c * g.o + o) * k + (k - 1 - i)) * k + (k - 1 - j)] =
+                        w[((o * g.c + c) * k + i) * k + j];
+                }
+            }
+        }
+    }
+    Some((gt, wt))
+}
+
+/// grad_x[n] = col2im(W^T[k][o] * dY_n[o][p]), or the transposed convolution (see
+/// `transposed_conv`) where that applies.
 pub(crate) fn grad_input<T: Elem>(g: &Geom, dy: &[T], w: &[T]) -> Vec<T> {
     match layout(g) {
         ConvStrategy::Batched => return grad_input_batched(g, dy, w),
         ConvStrategy::Pairs => return conv_pairs::grad_input(g, dy, w),
         _ => {}
+    }
+    if let Some((gt, wt)) = transposed_conv(g, w) {
+        return forward(&gt, dy, &wt);
     }
     let (k, p, img_len) = (g.k(), g.p(), g.c * g.h * g.w);
     let mut dx = vec![T::ZERO; g.n * img_len];
