@@ -34,7 +34,7 @@ pub struct LossConfig {
     /// one before (2x2 means of the cue images). Coarse levels widen the basin of the pose.
     pub scales: usize,
     /// CP-Net only, not in the paper (0 = off): the floor, in bins, under the standard deviation
-    /// of each LM probability volume (see `volume_floor_penalty`).
+    /// of each LM probability volume (see `volume_spread_penalty`).
     pub volume_std_floor_bins: f64,
     /// CP-Net only, not in the paper (0 = off): a ceiling, in bins, over the same standard
     /// deviation, so that the volumes carry the step's uncertainty instead of staying near
