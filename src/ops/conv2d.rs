@@ -23,9 +23,8 @@ pub enum ConvStrategy {
     /// read only padding skipped (see `conv_pairs`): for tiny maps.
     Pairs,
     /// Pairs for maps of at most `AUTO_PAIRS_MAX_PIXELS` output pixels (kernels over 1x1); per
-    /// image for maps of at
-    /// least `AUTO_MIN_PIXELS` when there are at least as many images as threads; batched
-    /// otherwise (small maps, or a batch too small to spread).
+    /// image for maps of at least `AUTO_MIN_PIXELS` when there are at least as many images as
+    /// threads; batched otherwise (small maps, or a batch too small to spread).
     Auto,
 }
 

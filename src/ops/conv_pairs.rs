@@ -33,39 +33,25 @@ fn pairs(g: &Geom) -> Vec<Pair> {
     v
 }
 
-/// a[n][ch][pix] -> [pix][ch][n].
-fn to_pixel_major<T: Elem>(a: &[T], n: usize, ch: usize, pix: usize) -> Vec<T> {
+/// a[d0][d1][d2] -> [d2][d1][d0]: images-major to pixel-major ([n][ch][pix] -> [pix][ch][n])
+/// and back, and with d1 = 1 a plain transpose.
+fn reverse_axes<T: Elem>(a: &[T], d0: usize, d1: usize, d2: usize) -> Vec<T> {
     let mut t = vec![T::ZERO; a.len()];
-    t.par_chunks_mut(ch * n).enumerate().for_each(|(p, blk)| {
-        for c in 0..ch {
-            for img in 0..n {
-                blk[c * n + img] = a[(img * ch + c) * pix + p];
+    t.par_chunks_mut(d1 * d0).enumerate().for_each(|(k, blk)| {
+        for j in 0..d1 {
+            for i in 0..d0 {
+                blk[j * d0 + i] = a[(i * d1 + j) * d2 + k];
             }
         }
     });
     t
 }
 
-/// [pix][ch][n] -> a[n][ch][pix].
-fn from_pixel_major<T: Elem>(t: &[T], n: usize, ch: usize, pix: usize) -> Vec<T> {
-    let mut a = vec![T::ZERO; t.len()];
-    a.par_chunks_mut(ch * pix)
-        .enumerate()
-        .for_each(|(img, blk)| {
-            for c in 0..ch {
-                for p in 0..pix {
-                    blk[c * pix + p] = t[(p * ch + c) * n + img];
-                }
-            }
-        });
-    a
-}
-
-/// Sums `terms` (lhs, rhs) products of shape (m, n, k) into `dst` (m x n, row-major); zeros
-/// when there are none.
 /// One product's operands: (lhs, its (row, column) strides), (rhs, its strides).
 type Term<'a, T> = ((&'a [T], (usize, usize)), (&'a [T], (usize, usize)));
 
+/// Sums `terms` (lhs, rhs) products of shape (m, n, k) into `dst` (m x n, row-major); zeros
+/// when there are none.
 fn sum_products<'a, T: Elem>(
     (m, n, k): (usize, usize, usize),
     dst: &mut [T],
@@ -113,7 +99,7 @@ fn sum_blocks<'a, T: Elem>(
 /// y[n][o][i] = sum over pairs (i, j, t) of W[o][c][t] x[n][c][j].
 pub(super) fn forward<T: Elem>(g: &Geom, x: &[T], w: &[T]) -> Vec<T> {
     let (taps, hw, p) = (g.kh * g.kw, g.h * g.w, g.p());
-    let xt = to_pixel_major(x, g.n, g.c, hw);
+    let xt = reverse_axes(x, g.n, g.c, hw);
     let pr = pairs(g);
     let mut yt = vec![T::ZERO; p * g.o * g.n];
     sum_blocks(
@@ -129,13 +115,13 @@ pub(super) fn forward<T: Elem>(g: &Geom, x: &[T], w: &[T]) -> Vec<T> {
             )
         },
     );
-    from_pixel_major(&yt, g.n, g.o, p)
+    reverse_axes(&yt, p, g.o, g.n)
 }
 
 /// dx[n][c][j] = sum over pairs (i, j, t) of W[o][c][t] dy[n][o][i].
 pub(super) fn grad_input<T: Elem>(g: &Geom, dy: &[T], w: &[T]) -> Vec<T> {
     let (taps, hw, p) = (g.kh * g.kw, g.h * g.w, g.p());
-    let dyt = to_pixel_major(dy, g.n, g.o, p);
+    let dyt = reverse_axes(dy, g.n, g.o, p);
     let pr = pairs(g);
     let mut dxt = vec![T::ZERO; hw * g.c * g.n];
     sum_blocks(
@@ -152,14 +138,14 @@ pub(super) fn grad_input<T: Elem>(g: &Geom, dy: &[T], w: &[T]) -> Vec<T> {
             )
         },
     );
-    from_pixel_major(&dxt, g.n, g.c, hw)
+    reverse_axes(&dxt, hw, g.c, g.n)
 }
 
 /// dW[o][c][t] = sum over pairs (i, j, t) and images of dy[n][o][i] x[n][c][j].
 pub(super) fn grad_weight<T: Elem>(g: &Geom, x: &[T], dy: &[T]) -> Vec<T> {
     let (taps, hw, p) = (g.kh * g.kw, g.h * g.w, g.p());
-    let xt = to_pixel_major(x, g.n, g.c, hw);
-    let dyt = to_pixel_major(dy, g.n, g.o, p);
+    let xt = reverse_axes(x, g.n, g.c, hw);
+    let dyt = reverse_axes(dy, g.n, g.o, p);
     let pr = pairs(g);
     let mut dwt = vec![T::ZERO; taps * g.o * g.c];
     sum_blocks(
@@ -177,11 +163,5 @@ pub(super) fn grad_weight<T: Elem>(g: &Geom, x: &[T], dy: &[T]) -> Vec<T> {
         },
     );
     // [t][o][c] -> [o][c][t].
-    let mut dw = vec![T::ZERO; dwt.len()];
-    for t in 0..taps {
-        for oc in 0..g.o * g.c {
-            dw[oc * taps + t] = dwt[t * g.o * g.c + oc];
-        }
-    }
-    dw
+    reverse_axes(&dwt, taps, 1, g.o * g.c)
 }
