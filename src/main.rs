@@ -8,6 +8,8 @@ fn main() {
     unsafe {
         libc::signal(libc::SIGPIPE, libc::SIG_DFL);
     }
+    // Before any thread starts: candle reads this when its thread pool starts.
+    uvonav::ops::tune_candle_threads();
     if let Err(e) = uvonav::cli::run() {
         eprintln!("error: {e:#}");
         std::process::exit(1);

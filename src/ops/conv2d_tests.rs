@@ -26,7 +26,7 @@ type Case = (
 /// non-square kernel, a 1x1 kernel, and a 5x5 stride-2 kernel (whose unfolding reads the input's
 /// stride phases, as the 7x7 stem's does); and tiny maps, which `Auto` runs by pixel pairs: a
 /// 2x2 map (3x3 kernel, padding 1), a 2x1 map by a 1x1 kernel, and a 4x3 map to 2x2 with stride 2.
-const CASES: [Case; 11] = [
+const CASES: [Case; 12] = [
     (1, 3, 7, 5, 5, 3, 3, 1, 0),
     (1, 3, 7, 5, 5, 3, 3, 2, 1),
     (2, 8, 7, 5, 13, 3, 3, 1, 1),
@@ -38,6 +38,9 @@ const CASES: [Case; 11] = [
     (3, 5, 2, 2, 7, 3, 3, 1, 1),
     (1, 4, 2, 1, 3, 1, 1, 1, 0),
     (2, 3, 4, 3, 5, 3, 3, 2, 1),
+    // Stride 1 with output rows as wide as input rows, a kernel wider than the map: the
+    // contiguous-run unfolding, with taps that read only padding.
+    (2, 3, 3, 2, 4, 5, 5, 1, 2),
 ];
 
 fn inputs(case: Case, dtype: DType) -> Result<(Tensor, Tensor)> {

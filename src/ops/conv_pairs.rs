@@ -35,15 +35,36 @@ fn pairs(g: &Geom) -> Vec<Pair> {
 
 /// a[d0][d1][d2] -> [d2][d1][d0]: images-major to pixel-major ([n][ch][pix] -> [pix][ch][n])
 /// and back, and with d1 = 1 a plain transpose.
+///
+/// The threads take runs of the last axis; each walks the first axis in blocks of `BLOCK`, so
+/// that the block's slice of `a` stays in L1 while every index of the run is written from it
+/// (one pass over `a` per thread). One index of the last axis per task, reading all of `a` with
+/// its stride each time, was 10% of a 64x64 step: the 256 x 256 x 3 x 3 weights' transposes
+/// read a 2.4 MB array nine times.
 fn reverse_axes<T: Elem>(a: &[T], d0: usize, d1: usize, d2: usize) -> Vec<T> {
+    const BLOCK: usize = 64;
     let mut t = vec![T::ZERO; a.len()];
-    t.par_chunks_mut(d1 * d0).enumerate().for_each(|(k, blk)| {
-        for j in 0..d1 {
-            for i in 0..d0 {
-                blk[j * d0 + i] = a[(i * d1 + j) * d2 + k];
+    if t.is_empty() {
+        return t;
+    }
+    let per_task = d2.div_ceil(super::im2col::threads());
+    t.par_chunks_mut(per_task * d1 * d0)
+        .enumerate()
+        .for_each(|(task, out)| {
+            let k0 = task * per_task;
+            let ks = out.len() / (d1 * d0);
+            for i0 in (0..d0).step_by(BLOCK) {
+                let i1 = (i0 + BLOCK).min(d0);
+                for dk in 0..ks {
+                    for j in 0..d1 {
+                        let row = &mut out[(dk * d1 + j) * d0..][i0..i1];
+                        for (i, o) in (i0..i1).zip(row) {
+                            *o = a[(i * d1 + j) * d2 + k0 + dk];
+                        }
+                    }
+                }
             }
-        }
-    });
+        });
     t
 }
 
@@ -96,10 +117,20 @@ fn sum_blocks<'a, T: Elem>(
     });
 }
 
+/// W[o][c][t] as [t][o][c]: each tap's [o][c] block contiguous, so that the products read it (or
+/// its transpose) as a plain matrix. Read in place with the tap's stride instead, gemm gathered
+/// the block anew for every pair: per (256 x 256, 32 columns) product 0.150 -> 0.105 ms for the
+/// forward's W_t and 0.156 -> 0.081 ms for the input gradient's W_t^T, one thread.
+fn tap_major<T: Elem>(g: &Geom, w: &[T]) -> Vec<T> {
+    reverse_axes(w, g.o * g.c, 1, g.kh * g.kw)
+}
+
 /// y[n][o][i] = sum over pairs (i, j, t) of W[o][c][t] x[n][c][j].
 pub(super) fn forward<T: Elem>(g: &Geom, x: &[T], w: &[T]) -> Vec<T> {
-    let (taps, hw, p) = (g.kh * g.kw, g.h * g.w, g.p());
+    let (hw, p) = (g.h * g.w, g.p());
     let xt = reverse_axes(x, g.n, g.c, hw);
+    let wt = tap_major(g, w);
+    let oc = g.o * g.c;
     let pr = pairs(g);
     let mut yt = vec![T::ZERO; p * g.o * g.n];
     sum_blocks(
@@ -110,7 +141,7 @@ pub(super) fn forward<T: Elem>(g: &Geom, x: &[T], w: &[T]) -> Vec<T> {
         |q| q.0,
         |&(_, j, t)| {
             (
-                (&w[t..], (g.c * taps, taps)),
+                (&wt[t * oc..][..oc], (g.c, 1)),
                 (&xt[j * g.c * g.n..][..g.c * g.n], (g.n, 1)),
             )
         },
@@ -120,8 +151,10 @@ pub(super) fn forward<T: Elem>(g: &Geom, x: &[T], w: &[T]) -> Vec<T> {
 
 /// dx[n][c][j] = sum over pairs (i, j, t) of W[o][c][t] dy[n][o][i].
 pub(super) fn grad_input<T: Elem>(g: &Geom, dy: &[T], w: &[T]) -> Vec<T> {
-    let (taps, hw, p) = (g.kh * g.kw, g.h * g.w, g.p());
+    let (hw, p) = (g.h * g.w, g.p());
     let dyt = reverse_axes(dy, g.n, g.o, p);
+    let wt = tap_major(g, w);
+    let oc = g.o * g.c;
     let pr = pairs(g);
     let mut dxt = vec![T::ZERO; hw * g.c * g.n];
     sum_blocks(
@@ -132,8 +165,8 @@ pub(super) fn grad_input<T: Elem>(g: &Geom, dy: &[T], w: &[T]) -> Vec<T> {
         |q| q.1,
         |&(i, _, t)| {
             (
-                // W_t^T: element (c, o) at o * c * taps + c * taps + t.
-                (&w[t..], (taps, g.c * taps)),
+                // W_t^T: element (c, o) of the tap's [o][c] block.
+                (&wt[t * oc..][..oc], (1, g.c)),
                 (&dyt[i * g.o * g.n..][..g.o * g.n], (g.n, 1)),
             )
         },

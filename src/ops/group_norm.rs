@@ -52,25 +52,43 @@ impl GnGeom {
     }
 }
 
-/// f64 sum of f(x) with four accumulators, so the adds do not wait on each other.
+/// Lanes of the partial sums: enough independent adds to fill two AVX2 registers of f32.
+const LANES: usize = 16;
+/// Elements summed in the input's own precision before the partial sums go into f64: short
+/// enough that f32 partial sums (16 lanes of 16 values each) lose nothing a test can see,
+/// long enough that the f64 adds are rare.
+const CHUNK: usize = 256;
+
+/// Sum of f(x) in f64: `LANES` independent partial sums in T over each `CHUNK`, added into an
+/// f64 total per chunk. In T = f32 the lanes vectorise; f64 statistics lane by lane (the earlier
+/// version) were this op's whole time.
 #[inline(always)]
-fn sum4<T: Real>(xs: &[T], f: impl Fn(f64) -> f64) -> f64 {
-    let mut acc = [0.0f64; 4];
-    let mut chunks = xs.chunks_exact(4);
-    for ch in &mut chunks {
-        for (a, &v) in acc.iter_mut().zip(ch) {
-            *a += f(v.to_f64());
+fn sum_lanes<T: Real>(xs: &[T], f: impl Fn(T) -> T) -> f64 {
+    let mut total = 0.0f64;
+    for ch in xs.chunks(CHUNK) {
+        let mut acc = [T::ZERO; LANES];
+        let mut it = ch.chunks_exact(LANES);
+        for v in &mut it {
+            for (a, &x) in acc.iter_mut().zip(v) {
+                *a += f(x);
+            }
         }
+        let tail = it.remainder().iter().fold(T::ZERO, |a, &x| a + f(x));
+        total += acc.iter().map(|a| a.to_f64()).sum::<f64>() + tail.to_f64();
     }
-    let tail: f64 = chunks.remainder().iter().map(|&v| f(v.to_f64())).sum();
-    (acc[0] + acc[1]) + (acc[2] + acc[3]) + tail
+    total
 }
 
-/// Mean and 1/sqrt(biased variance + eps) of one block, in f64.
+/// Mean and 1/sqrt(biased variance + eps) of one block (two passes: the mean, then the centred
+/// variance), accumulated as `sum_lanes` does.
 fn stats<T: Real>(xb: &[T], eps: f64) -> (f64, f64) {
     let m = xb.len() as f64;
-    let mean = sum4(xb, |v| v) / m;
-    let var = sum4(xb, |v| (v - mean) * (v - mean)) / m;
+    let mean = sum_lanes(xb, |v| v) / m;
+    let mt = T::from_f64(mean);
+    // The centred pass around the mean rounded to T; the rounding's offset d = mean_T - mean
+    // adds d^2 to the mean square, removed below.
+    let d = mt.to_f64() - mean;
+    let var = (sum_lanes(xb, |v| (v - mt) * (v - mt)) / m - d * d).max(0.0);
     (mean, 1.0 / (var + eps).sqrt())
 }
 
@@ -104,37 +122,42 @@ fn forward<T: Real>(g: &GnGeom, x: &[T], gamma: &[T], beta: &[T]) -> Vec<T> {
 }
 
 /// Per channel of a block: (sum dy', sum dy' * (x - mean)) in f64, where dy' is dy masked by
-/// y > 0 under relu.
+/// y > 0 under relu; partial sums in T by lanes and chunks, as `sum_lanes` does.
 #[inline(always)]
 fn grad_sums<T: Real>(x: &[T], y: &[T], dy: &[T], mean: f64, relu: bool) -> (f64, f64) {
-    let (mut s1, mut s2) = ([0.0f64; 4], [0.0f64; 4]);
-    let one = |x: T, y: T, d: T| {
-        let d = if !relu || y > T::ZERO {
-            d.to_f64()
-        } else {
-            0.0
-        };
-        (d, d * (x.to_f64() - mean))
+    let mt = T::from_f64(mean);
+    // sum dy' (x - mean) = sum dy' (x - mean_T) + (mean_T - mean) sum dy'.
+    let d = mt.to_f64() - mean;
+    let (mut t1, mut t2) = (0.0f64, 0.0f64);
+    let one = |x: T, y: T, g: T| {
+        let g = if !relu || y > T::ZERO { g } else { T::ZERO };
+        (g, g * (x - mt))
     };
-    let (xc, yc, dc) = (x.chunks_exact(4), y.chunks_exact(4), dy.chunks_exact(4));
-    let (xr, yr, dr) = (xc.remainder(), yc.remainder(), dc.remainder());
-    for ((x4, y4), d4) in xc.zip(yc).zip(dc) {
-        for l in 0..4 {
-            let (a, b) = one(x4[l], y4[l], d4[l]);
-            s1[l] += a;
-            s2[l] += b;
+    for ((xc, yc), dc) in x.chunks(CHUNK).zip(y.chunks(CHUNK)).zip(dy.chunks(CHUNK)) {
+        let (mut s1, mut s2) = ([T::ZERO; LANES], [T::ZERO; LANES]);
+        let (xl, yl, dl) = (
+            xc.chunks_exact(LANES),
+            yc.chunks_exact(LANES),
+            dc.chunks_exact(LANES),
+        );
+        let (xr, yr, dr) = (xl.remainder(), yl.remainder(), dl.remainder());
+        for ((x4, y4), d4) in xl.zip(yl).zip(dl) {
+            for l in 0..LANES {
+                let (a, b) = one(x4[l], y4[l], d4[l]);
+                s1[l] += a;
+                s2[l] += b;
+            }
         }
+        let (mut r1, mut r2) = (T::ZERO, T::ZERO);
+        for ((&x, &y), &g) in xr.iter().zip(yr).zip(dr) {
+            let (a, b) = one(x, y, g);
+            r1 += a;
+            r2 += b;
+        }
+        t1 += s1.iter().map(|a| a.to_f64()).sum::<f64>() + r1.to_f64();
+        t2 += s2.iter().map(|a| a.to_f64()).sum::<f64>() + r2.to_f64();
     }
-    let (mut t1, mut t2) = (0.0, 0.0);
-    for ((&x, &y), &d) in xr.iter().zip(yr).zip(dr) {
-        let (a, b) = one(x, y, d);
-        t1 += a;
-        t2 += b;
-    }
-    (
-        (s1[0] + s1[1]) + (s1[2] + s1[3]) + t1,
-        (s2[0] + s2[1]) + (s2[2] + s2[3]) + t2,
-    )
+    (t1, t2 + d * t1)
 }
 
 /// [dx (N*C*H*W) | dgamma (C) | dbeta (C)] in one buffer. With xhat = (x - mean) * rstd and

@@ -199,6 +199,12 @@ pub(super) fn im2col_rows<T: Elem>(
             for kj in 0..g.kw {
                 let row = ((c * g.kh + ki) * g.kw + kj) * ld;
                 let (lo, hi) = g.ox_range(kj);
+                if s == 1 && g.ow == g.w && phases.is_none() {
+                    let plane = &x[c * g.h * g.w..][..g.h * g.w];
+                    let dst = &mut col[row..row + (oy1 - oy0) * g.ow];
+                    stride1_tap_rows(g, plane, dst, (ki, kj), (lo, hi), (oy0, oy1));
+                    continue;
+                }
                 for oy in oy0..oy1 {
                     let at = row + (oy - oy0) * g.ow;
                     let dst = &mut col[at..at + g.ow];
@@ -232,6 +238,41 @@ pub(super) fn im2col_rows<T: Elem>(
                 }
             }
         }
+    }
+}
+
+/// One tap's unfolded rows `oy0..oy1` of a stride-1 convolution whose output rows are as wide as
+/// its input rows (`ow == w`, every "same" padding): there the tap's values for consecutive
+/// output rows are one contiguous run of the input plane, shifted by the tap's offset. So the
+/// whole run is one copy, after which the entries that wrapped around a row end (the columns
+/// outside `lo..hi`, which read the padding) are zeroed; rows whose input row is padding are zero.
+/// Per-row copies of 8-32 values each were most of this function's time before.
+fn stride1_tap_rows<T: Elem>(
+    g: &Geom,
+    plane: &[T],
+    dst: &mut [T],
+    (ki, kj): (usize, usize),
+    (lo, hi): (usize, usize),
+    (oy0, oy1): (usize, usize),
+) {
+    let w = g.w;
+    // Output rows whose input row oy + ki - pad lies inside the image.
+    let va = oy0.max(g.pad.saturating_sub(ki)).min(oy1);
+    let vb = oy1.min((g.h + g.pad).saturating_sub(ki)).max(va);
+    if va == vb || lo == hi {
+        dst.fill(T::ZERO);
+        return;
+    }
+    dst[..(va - oy0) * w].fill(T::ZERO);
+    dst[(vb - oy0) * w..].fill(T::ZERO);
+    let d0 = (va - oy0) * w + lo;
+    let d1 = (vb - 1 - oy0) * w + hi;
+    let s0 = (va + ki - g.pad) * w + lo + kj - g.pad;
+    dst[d0..d1].copy_from_slice(&plane[s0..s0 + (d1 - d0)]);
+    for oy in va..vb {
+        let r = &mut dst[(oy - oy0) * w..][..w];
+        r[..lo].fill(T::ZERO);
+        r[hi..].fill(T::ZERO);
     }
 }
 

@@ -104,6 +104,24 @@ pub fn cue_l1(src: &Tensor, tgt: &Tensor, depth_ref: &Tensor, op: &CueL1) -> Res
     }
 }
 
+/// Spin iterations of candle's own elementwise thread pool before an idle worker parks, unless
+/// `CANDLE_BARRIER_POOL_SPIN_LIMIT` is set already. Candle's default (25,000 `pause`s, about
+/// 2 ms here) keeps its worker spinning after every parallel candle op, on one of the two cores
+/// that the fast kernels' rayon threads run on next: `cargo xtask bench train-step`, one
+/// window, 69.5 -> 83.2 samples/s at 64x64 and 22.2 -> 27.6 at 128x128 with 1,000 (0 gave
+/// 80.6 and 26.8).
+pub const CANDLE_SPIN_LIMIT: u32 = 1000;
+
+/// Sets `CANDLE_BARRIER_POOL_SPIN_LIMIT` to `CANDLE_SPIN_LIMIT` unless the user chose a value.
+/// Candle reads it once, when its pool starts (its first parallel op), so binaries call this
+/// first thing in `main`, before any thread exists.
+pub fn tune_candle_threads() {
+    const VAR: &str = "CANDLE_BARRIER_POOL_SPIN_LIMIT";
+    if std::env::var_os(VAR).is_none() {
+        std::env::set_var(VAR, CANDLE_SPIN_LIMIT.to_string());
+    }
+}
+
 /// Chooses the fast CPU ops (true) or plain candle (false) for every op in this module.
 pub fn set_fast_ops(on: bool) {
     FAST_OPS.store(on, Ordering::Relaxed);

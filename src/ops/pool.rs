@@ -61,66 +61,191 @@ impl PoolGeom {
     }
 }
 
-/// The maximum of plane[y0..y1][x0..x1] and its index in the plane (first maximum wins; a NaN
-/// wins and sticks); (-inf, usize::MAX) for an empty window.
+/// max(a, v) where a NaN wins and sticks (nothing is larger than it); a select, not a branch.
 #[inline(always)]
-fn argmax<T: Real>(
-    plane: &[T],
-    w: usize,
-    (y0, y1): (usize, usize),
-    (x0, x1): (usize, usize),
-) -> (T, usize) {
-    if y0 == y1 || x0 == x1 {
-        return (T::NEG_INF, usize::MAX);
+fn nan_max<T: Real>(a: T, v: T) -> T {
+    if (v > a) | v.nan() {
+        v
+    } else {
+        a
     }
-    let mut at = y0 * w + x0;
-    let mut best = plane[at];
-    for iy in y0..y1 {
-        let row = &plane[iy * w + x0..iy * w + x1];
-        for (j, &v) in row.iter().enumerate() {
-            // Branch-free (selects, not jumps): on real activations the comparison's outcome is
-            // unpredictable, and mispredictions were most of this op's time.
-            let take = (v > best) | v.nan();
-            best = if take { v } else { best };
-            at = if take { iy * w + x0 + j } else { at };
+}
+
+/// One plane's window maxima (-inf for a window wholly in the padding), separably: every input
+/// row's maximum over each output column's window (`hm`, h x ow), then the maximum over each
+/// window's rows of those. For the row maxima each input row is split into its stride phases
+/// (`phase`: phase r holds columns r, r + s, ...), so that each kernel column's values for all
+/// output columns are one contiguous run of a phase; both passes then run along contiguous
+/// slices with no comparison waiting on another (they vectorise). A window scanned element by
+/// element, with its index, took 36 ms per call on ResNet18's 32x32x64x64 stem output, this 12.
+fn plane_max<T: Real>(
+    g: &PoolGeom,
+    rows: &[(usize, usize)],
+    xp: &[T],
+    (hm, phase): (&mut [T], &mut [T]),
+    yp: &mut [T],
+) {
+    let (s, pw) = (g.s, g.w.div_ceil(g.s));
+    for (hrow, xrow) in hm.chunks_exact_mut(g.ow).zip(xp.chunks_exact(g.w)) {
+        split_row(xrow, s, pw, phase);
+        hrow.fill(T::NEG_INF);
+        for kx in 0..g.k {
+            let (_, lo, hi, src) = column_run(g, kx, phase);
+            for (m, &v) in hrow[lo..hi].iter_mut().zip(src) {
+                *m = nan_max(*m, v);
+            }
         }
     }
-    (best, at)
+    for (yrow, &(y0, y1)) in yp.chunks_exact_mut(g.ow).zip(rows) {
+        yrow.fill(T::NEG_INF);
+        for hrow in hm[y0 * g.ow..y1 * g.ow].chunks_exact(g.ow) {
+            for (b, &v) in yrow.iter_mut().zip(hrow) {
+                *b = nan_max(*b, v);
+            }
+        }
+    }
+}
+
+/// `if take { a } else { b }` on indices as mask arithmetic (the compiler turns a plain select
+/// on them into a branch, which random data mispredicts half the time).
+#[inline(always)]
+fn pick(take: bool, a: u32, b: u32) -> u32 {
+    b ^ ((a ^ b) & (take as u32).wrapping_neg())
+}
+
+/// Whether `v` replaces the running maximum `m` (index `at`) of a scan in row-major order: a
+/// larger value, the first NaN, or anything where there is none yet.
+#[inline(always)]
+fn takes<T: Real>(v: T, m: T, at: u32) -> bool {
+    (v > m) | (v.nan() & !m.nan()) | (at == u32::MAX)
+}
+
+/// Each window's first maximum in row-major order, as an index in the plane (`u32::MAX` for a
+/// window wholly in the padding), by the same two passes and phases as `plane_max`, each
+/// running maximum carrying its index: the row pass takes the kernel's columns left to right,
+/// so it keeps each row's leftmost maximum, and the column pass the rows top to bottom.
+fn plane_argmax<T: Real>(
+    g: &PoolGeom,
+    rows: &[(usize, usize)],
+    xp: &[T],
+    (hm, hi, phase): (&mut [T], &mut [u32], &mut [T]),
+    (yp, ip): (&mut [T], &mut [u32]),
+) {
+    let (s, pw) = (g.s, g.w.div_ceil(g.s));
+    for (iy, ((hrow, irow), xrow)) in hm
+        .chunks_exact_mut(g.ow)
+        .zip(hi.chunks_exact_mut(g.ow))
+        .zip(xp.chunks_exact(g.w))
+        .enumerate()
+    {
+        split_row(xrow, s, pw, phase);
+        hrow.fill(T::NEG_INF);
+        irow.fill(u32::MAX);
+        for kx in 0..g.k {
+            let (off, lo, hi, src) = column_run(g, kx, phase);
+            for (ox, ((m, at), &v)) in hrow[lo..hi]
+                .iter_mut()
+                .zip(&mut irow[lo..hi])
+                .zip(src)
+                .enumerate()
+            {
+                let take = takes(v, *m, *at);
+                *m = if take { v } else { *m };
+                let col = ((lo + ox) * s) as isize + off;
+                *at = pick(take, (iy * g.w) as u32 + col as u32, *at);
+            }
+        }
+    }
+    for ((yrow, irow), &(y0, y1)) in yp
+        .chunks_exact_mut(g.ow)
+        .zip(ip.chunks_exact_mut(g.ow))
+        .zip(rows)
+    {
+        yrow.fill(T::NEG_INF);
+        irow.fill(u32::MAX);
+        for iy in y0..y1 {
+            let (hrow, hidx) = (&hm[iy * g.ow..][..g.ow], &hi[iy * g.ow..][..g.ow]);
+            for (((m, at), &v), &vi) in yrow.iter_mut().zip(irow.iter_mut()).zip(hrow).zip(hidx) {
+                let take = takes(v, *m, *at) & (vi != u32::MAX);
+                *m = if take { v } else { *m };
+                *at = pick(take, vi, *at);
+            }
+        }
+    }
+}
+
+/// One input row split into its `s` stride phases of `pw` values (phase r: columns r, r + s, ...).
+fn split_row<T: Real>(xrow: &[T], s: usize, pw: usize, phase: &mut [T]) {
+    for (r, ph) in phase.chunks_exact_mut(pw).enumerate() {
+        for (d, &v) in ph.iter_mut().zip(xrow.iter().skip(r).step_by(s)) {
+            *d = v;
+        }
+    }
+}
+
+/// Kernel column kx of every output column: (its offset off, so that output column ox reads
+/// input column ox * s + off; the output columns lo..hi where that lies inside the row; their
+/// inputs, contiguous in the phase `phase` holds).
+fn column_run<'p, T: Real>(
+    g: &PoolGeom,
+    kx: usize,
+    phase: &'p [T],
+) -> (isize, usize, usize, &'p [T]) {
+    let (s, pw) = (g.s, g.w.div_ceil(g.s));
+    let off = kx as isize - g.p as isize;
+    let (r, q) = (
+        off.rem_euclid(s as isize) as usize,
+        off.div_euclid(s as isize),
+    );
+    let lo = ((-off).max(0) as usize).div_ceil(s).min(g.ow);
+    let hi = ((g.w as isize - off).max(0) as usize)
+        .div_ceil(s)
+        .clamp(lo, g.ow);
+    let src = &phase[r * pw..][..pw][(lo as isize + q) as usize..];
+    (off, lo, hi, &src[..hi - lo])
+}
+
+/// Per-worker scratch of `plane_max`: the row maxima and one row's stride phases.
+fn max_scratch<T: Real>(g: &PoolGeom) -> (Vec<T>, Vec<T>) {
+    (
+        vec![T::ZERO; g.h * g.ow],
+        vec![T::ZERO; g.s * g.w.div_ceil(g.s)],
+    )
 }
 
 fn forward<T: Real>(g: &PoolGeom, x: &[T]) -> Vec<T> {
-    let (rows, cols) = (g.ranges(g.h, g.oh), g.ranges(g.w, g.ow));
+    let rows = g.ranges(g.h, g.oh);
     let (plane, oplane) = (g.h * g.w, g.oh * g.ow);
     let mut y = vec![T::ZERO; g.n * g.c * oplane];
     y.par_chunks_mut(oplane)
         .zip(x.par_chunks(plane))
         .with_min_len(min_blocks(plane))
-        .for_each(|(yp, xp)| {
-            for (orow, &ry) in yp.chunks_exact_mut(g.ow).zip(&rows) {
-                for (o, &rx) in orow.iter_mut().zip(&cols) {
-                    *o = argmax(xp, g.w, ry, rx).0;
-                }
-            }
-        });
+        .for_each_init(
+            || max_scratch::<T>(g),
+            |(hm, ph), (yp, xp)| plane_max(g, &rows, xp, (hm, ph), yp),
+        );
     y
 }
 
-/// dx: each output's gradient added onto its window's (recomputed) argmax.
+/// dx: each output's gradient added onto its window's (recomputed) first maximum.
 fn backward<T: Real>(g: &PoolGeom, x: &[T], dy: &[T]) -> Vec<T> {
-    let (rows, cols) = (g.ranges(g.h, g.oh), g.ranges(g.w, g.ow));
+    let rows = g.ranges(g.h, g.oh);
     let (plane, oplane) = (g.h * g.w, g.oh * g.ow);
     let mut dx = vec![T::ZERO; x.len()];
+    let scratch = || {
+        let (hm, ph) = max_scratch::<T>(g);
+        let o = vec![T::ZERO; oplane];
+        (hm, vec![0u32; g.h * g.ow], ph, o, vec![0u32; oplane])
+    };
     dx.par_chunks_mut(plane)
         .zip(x.par_chunks(plane))
         .zip(dy.par_chunks(oplane))
         .with_min_len(min_blocks(plane))
-        .for_each(|((dxp, xp), dyp)| {
-            for (drow, &ry) in dyp.chunks_exact(g.ow).zip(&rows) {
-                for (&d, &rx) in drow.iter().zip(&cols) {
-                    let at = argmax(xp, g.w, ry, rx).1;
-                    if at != usize::MAX {
-                        dxp[at] += d;
-                    }
+        .for_each_init(scratch, |(hm, hi, ph, yp, ip), ((dxp, xp), dyp)| {
+            plane_argmax(g, &rows, xp, (hm, hi, ph), (yp, ip));
+            for (&at, &d) in ip.iter().zip(dyp) {
+                if at != u32::MAX {
+                    dxp[at as usize] += d;
                 }
             }
         });

@@ -145,12 +145,22 @@ fn bwd<T: Real>(
     v: &[T],
     g: &[T],
     (b, c, h, w): (usize, usize, usize, usize),
+    want_src: bool,
 ) -> (Vec<T>, Vec<T>, Vec<T>) {
     let n = u.len() / b;
-    let mut dsrc = vec![T::ZERO; b * c * h * w];
+    // Without the source's gradient, each image's chunk of it is empty (the zip below still
+    // pairs images with their coordinates' gradients).
+    let per_img = if want_src { c * h * w } else { 0 };
+    let mut dsrc = vec![T::ZERO; b * per_img];
     let mut du = vec![T::ZERO; b * n];
     let mut dv = vec![T::ZERO; b * n];
-    dsrc.par_chunks_mut(c * h * w)
+    let chunks: Vec<&mut [T]> = if want_src {
+        dsrc.chunks_mut(per_img).collect()
+    } else {
+        (0..b).map(|_| <&mut [T]>::default()).collect()
+    };
+    chunks
+        .into_par_iter()
         .zip(du.par_chunks_mut(n).zip(dv.par_chunks_mut(n)))
         .enumerate()
         .for_each(|(bi, (ds, (du, dv)))| {
@@ -167,10 +177,12 @@ fn bwd<T: Real>(
                     let (s00, s10, s01, s11) = (s(0), s(1), s(2), s(3));
                     su += go * (gv * (s10 - s00) + fv * (s11 - s01));
                     sv += go * (gu * (s01 - s00) + fu * (s11 - s10));
-                    let dplane = &mut ds[ch * h * w..][..h * w];
-                    for k in 0..4 {
-                        if let Some(i) = idx[k] {
-                            dplane[i] += wt[k] * go;
+                    if want_src {
+                        let dplane = &mut ds[ch * h * w..][..h * w];
+                        for k in 0..4 {
+                            if let Some(i) = idx[k] {
+                                dplane[i] += wt[k] * go;
+                            }
                         }
                     }
                 }
@@ -181,9 +193,10 @@ fn bwd<T: Real>(
     (dsrc, du, dv)
 }
 
-/// The kernels for `dispatch`: the source's (B, C, H, W); the backward's also B * N.
+/// The kernels for `dispatch`: the source's (B, C, H, W); the backward's also B * N and whether
+/// the source's gradient is wanted.
 struct FwdKernel((usize, usize, usize, usize));
-struct BwdKernel((usize, usize, usize, usize), usize);
+struct BwdKernel((usize, usize, usize, usize), usize, bool);
 
 impl Kernel<3> for FwdKernel {
     fn run<T: Real>(&self, [s, u, v]: [&[T]; 3]) -> Vec<T> {
@@ -192,10 +205,11 @@ impl Kernel<3> for FwdKernel {
 }
 
 impl Kernel<3> for BwdKernel {
-    /// `uv` is u then v, each (B, N); the result is src's gradient, then u's, then v's.
+    /// `uv` is u then v, each (B, N); the result is src's gradient (when wanted), then u's,
+    /// then v's.
     fn run<T: Real>(&self, [s, uv, g]: [&[T]; 3]) -> Vec<T> {
         let (u, v) = uv.split_at(self.1);
-        let (mut out, du, dv) = bwd(s, u, v, g, self.0);
+        let (mut out, du, dv) = bwd(s, u, v, g, self.0, self.2);
         out.extend(du);
         out.extend(dv);
         out
@@ -204,8 +218,11 @@ impl Kernel<3> for BwdKernel {
 
 struct SampleOp;
 /// (src, [u; v] stacked as (2, B, N), upstream gradient) -> the three gradients, packed into one
-/// flat tensor (src's, then u's, then v's) that `SampleOp::bwd` splits.
-struct SampleGrad;
+/// flat tensor (src's, then u's, then v's) that `SampleOp::bwd` splits. Without the source's
+/// gradient (`SampleGrad(false)`: the source is data, as the reprojection loss's cues are), only
+/// u's and v's: the source's would be a zero-filled image-sized buffer, scattered into and then
+/// added into a gradient nothing reads.
+struct SampleGrad(bool);
 
 impl CustomOp3 for SampleOp {
     fn name(&self) -> &'static str {
@@ -239,14 +256,19 @@ impl CustomOp3 for SampleOp {
     ) -> Result<(Option<Tensor>, Option<Tensor>, Option<Tensor>)> {
         let dims = src.dims4()?;
         let uv = Tensor::stack(&[u, v], 0)?;
-        let packed = src.apply_op3_no_bwd(&uv, &g.contiguous()?, &SampleGrad)?;
+        let want_src = src.track_op();
+        let packed = src.apply_op3_no_bwd(&uv, &g.contiguous()?, &SampleGrad(want_src))?;
         let (b, c, h, w) = dims;
         let n = u.dim(1)?;
-        let img = b * c * h * w;
-        let dsrc = packed.narrow(0, 0, img)?.reshape((b, c, h, w))?;
+        let img = if want_src { b * c * h * w } else { 0 };
+        let dsrc = if want_src {
+            Some(packed.narrow(0, 0, img)?.reshape((b, c, h, w))?)
+        } else {
+            None
+        };
         let du = packed.narrow(0, img, b * n)?.reshape((b, n))?;
         let dv = packed.narrow(0, img + b * n, b * n)?.reshape((b, n))?;
-        Ok((Some(dsrc), Some(du), Some(dv)))
+        Ok((dsrc, Some(du), Some(dv)))
     }
 }
 
@@ -268,10 +290,11 @@ impl CustomOp3 for SampleGrad {
         let out = dispatch(
             self.name(),
             [(s1, l1), (s2, l2), (s3, l3)],
-            &BwdKernel(dims, b * n),
+            &BwdKernel(dims, b * n, self.0),
         )?;
         let (_, c, h, w) = dims;
-        Ok((out, Shape::from(b * c * h * w + 2 * b * n)))
+        let img = if self.0 { b * c * h * w } else { 0 };
+        Ok((out, Shape::from(img + 2 * b * n)))
     }
 }
 
@@ -359,6 +382,23 @@ mod tests {
                     assert!(max_rel(a, p) < tol, "grad {k} {dtype:?} {b}x{c}x{h}x{w}");
                 }
             }
+        }
+    }
+
+    #[test]
+    fn untracked_source_skips_its_gradient_only() {
+        let (b, c, h, w, n) = (2, 3, 6, 5, 11);
+        let src = det(&[b, c, h, w], 6, -1.0, 1.0, DType::F64);
+        let (u, v) = coords(b, n, w, h, 7, DType::F64);
+        let r = det(&[b, c, n], 8, -1.0, 1.0, DType::F64);
+        let tracked = grads(bilinear_sample_fast, &src, &u, &v, &r);
+        let (uu, vv) = (Var::from_tensor(&u).unwrap(), Var::from_tensor(&v).unwrap());
+        let y = bilinear_sample_fast(&src, uu.as_tensor(), vv.as_tensor()).unwrap();
+        let g = (y * &r).unwrap().sum_all().unwrap().backward().unwrap();
+        assert!(g.get(&src).is_none(), "data source got a gradient");
+        for (k, x) in [uu, vv].iter().enumerate() {
+            let got = g.get(x.as_tensor()).unwrap();
+            assert_eq!(max_rel(got, &tracked[1 + k]), 0.0, "coordinate {k}");
         }
     }
 

@@ -63,6 +63,8 @@ enum Cmd {
 }
 
 fn main() -> Result<()> {
+    // Before any thread starts: candle reads this when its thread pool starts.
+    uvonav::ops::tune_candle_threads();
     match Cli::parse().cmd {
         Cmd::Table3 { refine } => table3(refine),
         Cmd::Bench {

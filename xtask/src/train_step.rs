@@ -169,6 +169,8 @@ fn op_table(calls: &[OpCall], seconds: f64, detail: bool) -> Result<()> {
     let mut shapes: Vec<(String, usize, f64, f64)> = Vec::new();
     // Per shape: ms of forward, weight gradient, input gradient (`detail` only).
     let mut passes: Vec<(String, [f64; 3])> = Vec::new();
+    // Per kind: ms of the forward alone on untracked inputs (`detail` only; convs: see `passes`).
+    let mut fwd_only: Vec<(&str, usize, f64, f64)> = Vec::new();
     let mut add = |kind: &'static str, t: f64, flops: f64| tally(&mut rows, kind, t, flops);
     for c in calls {
         match c {
@@ -224,6 +226,15 @@ fn op_table(calls: &[OpCall], seconds: f64, detail: bool) -> Result<()> {
                     Ok(())
                 })?;
                 add("group_norm (+relu)", t, 0.0);
+                if detail {
+                    let xt = xv.as_tensor().detach();
+                    let (gt, bt) = (g.as_tensor().detach(), b.as_tensor().detach());
+                    let f = time(&|| {
+                        ops::group_norm(&xt, gr, &gt, &bt, 1e-5, r)?;
+                        Ok(())
+                    })?;
+                    tally(&mut fwd_only, "group_norm (+relu)", f, 0.0);
+                }
             }
             OpCall::MaxPool {
                 x,
@@ -240,6 +251,14 @@ fn op_table(calls: &[OpCall], seconds: f64, detail: bool) -> Result<()> {
                     Ok(())
                 })?;
                 add("max_pool 3x3/2", t, 0.0);
+                if detail {
+                    let xt = xv.as_tensor().detach();
+                    let f = time(&|| {
+                        ops::max_pool2d(&xt, k, s, p)?;
+                        Ok(())
+                    })?;
+                    tally(&mut fwd_only, "max_pool 3x3/2", f, 0.0);
+                }
             }
             OpCall::AddRelu { x } => {
                 let (a, b) = (var(x)?, var(x)?);
@@ -250,6 +269,14 @@ fn op_table(calls: &[OpCall], seconds: f64, detail: bool) -> Result<()> {
                     Ok(())
                 })?;
                 add("add+relu", t, 0.0);
+                if detail {
+                    let (at, bt) = (a.as_tensor().detach(), b.as_tensor().detach());
+                    let f = time(&|| {
+                        ops::add_relu(&at, &bt)?;
+                        Ok(())
+                    })?;
+                    tally(&mut fwd_only, "add+relu", f, 0.0);
+                }
             }
             OpCall::Sample { src, points } => {
                 let s = var(src)?;
@@ -263,6 +290,18 @@ fn op_table(calls: &[OpCall], seconds: f64, detail: bool) -> Result<()> {
                     Ok(())
                 })?;
                 add("bilinear warp", t, 0.0);
+                if detail {
+                    let (st, ut, vt) = (
+                        s.as_tensor().detach(),
+                        u.as_tensor().detach(),
+                        v.as_tensor().detach(),
+                    );
+                    let f = time(&|| {
+                        ops::bilinear_sample(&st, &ut, &vt)?;
+                        Ok(())
+                    })?;
+                    tally(&mut fwd_only, "bilinear warp", f, 0.0);
+                }
             }
         }
     }
@@ -273,7 +312,12 @@ fn op_table(calls: &[OpCall], seconds: f64, detail: bool) -> Result<()> {
         } else {
             "       -".into()
         };
-        println!("  {k:<44} {n:5} {:10.2} {g}", t * 1e3);
+        let fwd = fwd_only
+            .iter()
+            .find(|q| q.0 == k)
+            .map(|q| format!("   (forward alone {:.2} ms)", q.2 * 1e3))
+            .unwrap_or_default();
+        println!("  {k:<44} {n:5} {:10.2} {g}{fwd}", t * 1e3);
     }
     if detail {
         println!(
