@@ -4,6 +4,7 @@
 mod dataset;
 mod episodes;
 mod eval_vo;
+mod export_vo;
 mod gen_dataset;
 mod render;
 mod scene;
@@ -39,6 +40,8 @@ enum Command {
     TrainVo(train_vo::Args),
     /// Stage I: per-step errors, drift, TUM trajectories and a picture of trained VO weights.
     EvalVo(eval_vo::Args),
+    /// Stage I: a run's weights as a compact folder to ship (f16 parameters, config, meta, losses).
+    ExportVo(export_vo::Args),
 }
 
 pub fn run() -> Result<()> {
@@ -50,6 +53,7 @@ pub fn run() -> Result<()> {
         Command::Scene(a) => scene::run(a),
         Command::TrainVo(a) => train_vo::run(a),
         Command::EvalVo(a) => eval_vo::run(a),
+        Command::ExportVo(a) => export_vo::run(a),
     }
 }
 

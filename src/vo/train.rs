@@ -32,12 +32,44 @@ pub fn build_net(cfg: &NetConfig, dev: &Device) -> Result<(VarMap, CpNet)> {
     Ok((vm, net))
 }
 
-/// Loads weights saved by training (safetensors) into a network built from `cfg`.
+/// Loads weights saved by training (safetensors, f32; or f16 as shipped under `assets/`) into a
+/// network built from `cfg`.
 pub fn load_net(cfg: &NetConfig, weights: &Path, dev: &Device) -> Result<(VarMap, CpNet)> {
-    let (mut vm, net) = build_net(cfg, dev)?;
-    vm.load(weights)
-        .with_context(|| format!("loading VO weights {}", weights.display()))?;
+    let (vm, net) = build_net(cfg, dev)?;
+    let ctx = || format!("loading VO weights {}", weights.display());
+    let file = candle_core::safetensors::load(weights, dev).with_context(ctx)?;
+    let vars = vm.data().lock().expect("var map lock");
+    let mut names: Vec<&String> = vars.keys().collect();
+    names.sort();
+    for name in names {
+        let t = file.get(name).with_context(|| {
+            format!("{}: no tensor '{name}' (another config's weights?)", ctx())
+        })?;
+        let var = &vars[name];
+        if t.dims() != var.dims() {
+            bail!(
+                "{}: '{name}' is {:?}, the config's network wants {:?} (another config's weights?)",
+                ctx(),
+                t.dims(),
+                var.dims()
+            );
+        }
+        var.set(&t.to_dtype(var.dtype())?)?;
+    }
+    drop(vars);
     Ok((vm, net))
+}
+
+/// Writes the network's parameters as f16 safetensors: half the size of training's f32
+/// checkpoints, for the weights shipped under `assets/` (`load_net` reads both).
+pub fn save_f16(vm: &VarMap, path: &Path) -> Result<()> {
+    let vars = vm.data().lock().expect("var map lock");
+    let mut map = std::collections::HashMap::new();
+    for (name, var) in vars.iter() {
+        map.insert(name.clone(), var.as_tensor().to_dtype(DType::F16)?);
+    }
+    candle_core::safetensors::save(&map, path)
+        .with_context(|| format!("writing {}", path.display()))
 }
 
 /// What one step measured besides the loss.
@@ -584,6 +616,42 @@ fn checkpoint(
 mod tests {
     use super::*;
     use crate::vo::net::Bins;
+
+    /// f16 export: `load_net` reads it back into the same network to f16 precision, and weights
+    /// of another config (another width) are refused with the parameter's name.
+    #[test]
+    fn f16_weights_load_back_and_other_configs_are_refused() {
+        let dir = tempfile::tempdir().unwrap();
+        let cfg = NetConfig {
+            width: 8,
+            head_channels: 16,
+            ..NetConfig::default()
+        };
+        let (vm, _) = build_net(&cfg, &Device::Cpu).unwrap();
+        let path = dir.path().join("m.safetensors");
+        save_f16(&vm, &path).unwrap();
+        let (back, _) = load_net(&cfg, &path, &Device::Cpu).unwrap();
+        let (a, b) = (vm.data().lock().unwrap(), back.data().lock().unwrap());
+        assert_eq!(a.len(), b.len());
+        for (name, v) in a.iter() {
+            let w = &b[name];
+            assert_eq!(w.dtype(), DType::F32, "{name}");
+            let err = (v.as_tensor() - w.as_tensor())
+                .unwrap()
+                .abs()
+                .unwrap()
+                .max_all()
+                .unwrap()
+                .to_scalar::<f32>()
+                .unwrap();
+            let scale = v.as_tensor().abs().unwrap().max_all().unwrap();
+            let scale = scale.to_scalar::<f32>().unwrap();
+            assert!(err <= scale * 1e-3, "{name}: f16 round trip off by {err}");
+        }
+        let wider = NetConfig { width: 16, ..cfg };
+        let e = load_net(&wider, &path, &Device::Cpu).err().unwrap();
+        assert!(format!("{e:#}").contains("another config"), "{e:#}");
+    }
 
     /// A two-hot target sums to one and its expectation over the bin centres is the value
     /// itself inside the range (clamped to the end bins outside it).
