@@ -32,7 +32,9 @@ impl PoolGeom {
         s: usize,
         p: usize,
     ) -> Option<PoolGeom> {
-        if k == 0 || s == 0 || h + 2 * p < k || w + 2 * p < k || n * c * h * w == 0 {
+        // Indices in a plane are u32 (`plane_argmax`).
+        let plane_fits = h * w < u32::MAX as usize;
+        if k == 0 || s == 0 || h + 2 * p < k || w + 2 * p < k || n * c * h * w == 0 || !plane_fits {
             return None;
         }
         Some(PoolGeom {
@@ -77,7 +79,8 @@ fn nan_max<T: Real>(a: T, v: T) -> T {
 /// (`phase`: phase r holds columns r, r + s, ...), so that each kernel column's values for all
 /// output columns are one contiguous run of a phase; both passes then run along contiguous
 /// slices with no comparison waiting on another (they vectorise). A window scanned element by
-/// element, with its index, took 36 ms per call on ResNet18's 32x32x64x64 stem output, this 12.
+/// element, with its index, took 36 ms per call on ResNet18's 32x32x64x64 stem output (the first
+/// separable version, still branching on the index), this 7.6 ms (one thread).
 fn plane_max<T: Real>(
     g: &PoolGeom,
     rows: &[(usize, usize)],
