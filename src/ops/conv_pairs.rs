@@ -36,13 +36,14 @@ fn pairs(g: &Geom) -> Vec<Pair> {
 /// a[d0][d1][d2] -> [d2][d1][d0]: images-major to pixel-major ([n][ch][pix] -> [pix][ch][n])
 /// and back, and with d1 = 1 a plain transpose.
 ///
-/// The threads take runs of the last axis; each walks the first axis in blocks of `BLOCK`, so
-/// that the block's slice of `a` stays in L1 while every index of the run is written from it
-/// (one pass over `a` per thread). One index of the last axis per task, reading all of `a` with
-/// its stride each time, was 10% of a 64x64 step: the 256 x 256 x 3 x 3 weights' transposes
-/// read a 2.4 MB array nine times.
+/// The threads take runs of the last axis. Each walks blocks of `BLOCK` x `BLOCK` (first axis x
+/// middle axis): it reads each row of `a` in the block front to back and writes `BLOCK`-long runs
+/// of the output, so both sides stay in a few cache lines. Reading down the first axis instead
+/// (one element per row of `a`, rows d1 * d2 apart) hit the same L1 set for every row where that
+/// stride is a multiple of 4 KB, as the 256-channel 2x2 activations' is: this function was 10% of
+/// a 64x64 step.
 fn reverse_axes<T: Elem>(a: &[T], d0: usize, d1: usize, d2: usize) -> Vec<T> {
-    const BLOCK: usize = 64;
+    const BLOCK: usize = 16;
     let mut t = vec![T::ZERO; a.len()];
     if t.is_empty() {
         return t;
@@ -54,12 +55,13 @@ fn reverse_axes<T: Elem>(a: &[T], d0: usize, d1: usize, d2: usize) -> Vec<T> {
             let k0 = task * per_task;
             let ks = out.len() / (d1 * d0);
             for i0 in (0..d0).step_by(BLOCK) {
-                let i1 = (i0 + BLOCK).min(d0);
-                for dk in 0..ks {
-                    for j in 0..d1 {
-                        let row = &mut out[(dk * d1 + j) * d0..][i0..i1];
-                        for (i, o) in (i0..i1).zip(row) {
-                            *o = a[(i * d1 + j) * d2 + k0 + dk];
+                for j0 in (0..d1).step_by(BLOCK) {
+                    for i in i0..(i0 + BLOCK).min(d0) {
+                        for j in j0..(j0 + BLOCK).min(d1) {
+                            let src = &a[(i * d1 + j) * d2 + k0..][..ks];
+                            for (dk, &v) in src.iter().enumerate() {
+                                out[(dk * d1 + j) * d0 + i] = v;
+                            }
                         }
                     }
                 }
