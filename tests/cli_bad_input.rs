@@ -316,3 +316,37 @@ fn the_stored_gzip_helper_makes_files_sim_reads() {
         "so the truncation case above tests truncation"
     );
 }
+
+/// `export-vo` refuses weights without their run's config beside them, naming the file it
+/// needs; on the shipped weights it writes an f16 folder half their size that `eval-vo` would
+/// read (config and meta copied).
+#[test]
+fn export_vo_needs_the_run_folder_and_halves_the_weights() {
+    let t = tempfile::tempdir().unwrap();
+    let lone = write_file(t.path(), "model.safetensors", b"not weights");
+    let out = t.path().join("out");
+    fails_cleanly(
+        &[
+            "export-vo",
+            "--weights",
+            lone.to_str().unwrap(),
+            "--out",
+            out.to_str().unwrap(),
+        ],
+        &["config.toml"],
+    );
+    let shipped = Path::new(env!("CARGO_MANIFEST_DIR")).join("assets/vo/cpu/model.safetensors");
+    common::uvonav_ok(&[
+        "export-vo",
+        "--weights",
+        shipped.to_str().unwrap(),
+        "--out",
+        out.to_str().unwrap(),
+    ]);
+    for f in ["config.toml", "meta.json"] {
+        assert!(out.join(f).exists(), "{f} not copied");
+    }
+    let size = |p: &Path| std::fs::metadata(p).unwrap().len() as f64;
+    let ratio = size(&out.join("model.safetensors")) / size(&shipped);
+    assert!((0.45..0.55).contains(&ratio), "f16 / f32 size ratio {ratio}");
+}

@@ -60,8 +60,8 @@ const LANES: usize = 16;
 const CHUNK: usize = 256;
 
 /// Sum of f(x) in f64: `LANES` independent partial sums in T over each `CHUNK`, added into an
-/// f64 total per chunk. In T = f32 the lanes vectorise; f64 statistics lane by lane (the earlier
-/// version) were this op's whole time.
+/// f64 total per chunk. In T = f32 the lanes vectorise; the earlier f64 sums with four
+/// accumulators took 2.9% of a 128x128 step in `stats` alone, these 1.5% (perf, one window).
 #[inline(always)]
 fn sum_lanes<T: Real>(xs: &[T], f: impl Fn(T) -> T) -> f64 {
     let mut total = 0.0f64;
