@@ -348,5 +348,8 @@ fn export_vo_needs_the_run_folder_and_halves_the_weights() {
     }
     let size = |p: &Path| std::fs::metadata(p).unwrap().len() as f64;
     let ratio = size(&out.join("model.safetensors")) / size(&shipped);
-    assert!((0.45..0.55).contains(&ratio), "f16 / f32 size ratio {ratio}");
+    assert!(
+        (0.45..0.55).contains(&ratio),
+        "f16 / f32 size ratio {ratio}"
+    );
 }
