@@ -50,6 +50,10 @@ enum Cmd {
         /// train-step: every convolution shape on its own row).
         #[arg(long)]
         detail: bool,
+        /// train-step: also score the unwarped sources (auto-masking, as the paper's loss; off in
+        /// `configs/cpu.toml` and in the peer `torch_reference.py`).
+        #[arg(long)]
+        automask: bool,
         /// train-step: the fast convolution's layout: auto, per-image, batched or pairs.
         #[arg(long, default_value = "auto")]
         conv: String,
@@ -76,6 +80,7 @@ fn main() -> Result<()> {
             scene,
             seconds,
             detail,
+            automask,
             conv,
             hidden,
             unroll,
@@ -91,7 +96,7 @@ fn main() -> Result<()> {
                     "pairs" => uvonav::ops::ConvStrategy::Pairs,
                     other => bail!("--conv: '{other}' (known: auto, per-image, batched, pairs)"),
                 });
-                train_step::bench(res, width, batch, plain, seconds, detail)
+                train_step::bench(res, width, batch, plain, seconds, detail, automask)
             }
             other => bail!("unknown benchmark '{other}' (known: render, conv2d, train-step, lstm)"),
         },

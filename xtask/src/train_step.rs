@@ -53,6 +53,7 @@ pub fn bench(
     plain: bool,
     seconds: f64,
     detail: bool,
+    automask: bool,
 ) -> Result<()> {
     ops::set_fast_ops(!plain);
     let dev = Device::Cpu;
@@ -71,7 +72,12 @@ pub fn bench(
         .collect();
     let n_params: usize = params.iter().map(|(_, v)| v.elem_count()).sum();
     let mut opt = Optimizer::new(OptimizerKind::Adam, params)?;
-    let loss_cfg = LossConfig::default();
+    // The peer (`torch_reference.py`) has no auto-masking, nor has `configs/cpu.toml`; with
+    // `--automask` the loss also scores the unwarped sources, as the paper's loss does.
+    let loss_cfg = LossConfig {
+        automask,
+        ..LossConfig::default()
+    };
     let rays = pyramid_rays(res, res, 70.0, 1, &dev)?;
     let bt = synthetic_batch(batch, res, &dev)?;
     let noise = Tensor::zeros((batch, 1, res, res), DType::F32, &dev)?;
@@ -123,8 +129,9 @@ pub fn bench(
         batch as f64 / step
     );
     println!(
-        "  {} ops, {:.2}M parameters, {} threads; step {:.1} ms = network forward {:.1} + loss forward {:.1} + backward {:.1} + Adam {:.1} (medians)",
+        "  {} ops, {}, {:.2}M parameters, {} threads; step {:.1} ms = network forward {:.1} + loss forward {:.1} + backward {:.1} + Adam {:.1} (medians)",
         if plain { "plain candle" } else { "fast" },
+        if automask { "auto-masking" } else { "no auto-masking (as the peer)" },
         n_params as f64 / 1e6,
         rayon::current_num_threads(),
         step * 1e3,
