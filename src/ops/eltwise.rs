@@ -15,7 +15,11 @@ pub(super) fn min_blocks(block: usize) -> usize {
 
 /// What the normalisation and pooling kernels need beyond `Elem`.
 pub(crate) trait Real:
-    Elem + PartialOrd + std::ops::Mul<Output = Self> + std::ops::Sub<Output = Self>
+    Elem
+    + PartialOrd
+    + std::ops::Mul<Output = Self>
+    + std::ops::Sub<Output = Self>
+    + std::ops::Div<Output = Self>
 {
     const NEG_INF: Self;
     fn to_f64(self) -> f64;

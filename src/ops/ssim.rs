@@ -55,40 +55,101 @@ pub fn ssim_dissimilarity_fast(x: &Tensor, y: &Tensor) -> Result<Tensor> {
     x.contiguous()?.apply_op2(&y.contiguous()?, Ssim)
 }
 
-#[inline]
-fn reflect(i: isize, n: usize) -> usize {
-    if i < 0 {
-        (-i) as usize
-    } else if i as usize >= n {
-        2 * n - 2 - i as usize
-    } else {
-        i as usize
+/// 1-D reflect-padded sum of three along a row of `n` >= 2: out[i] = v[i-1] + v[i] + v[i+1],
+/// with v[-1] = v[1] and v[n] = v[n-2]; strided so that it also runs down columns.
+#[inline(always)]
+fn sum3(v: &[f64], out: &mut [f64], n: usize, stride: usize) {
+    let at = |i: usize| v[i * stride];
+    out[0] = at(1) + at(0) + at(1);
+    for i in 1..n - 1 {
+        out[i * stride] = at(i - 1) + at(i) + at(i + 1);
     }
+    out[(n - 1) * stride] = at(n - 2) + at(n - 1) + at(n - 2);
 }
 
-/// Window statistics (mx, my, Exx, Eyy, Exy) at pixel (r, c) of one plane.
-#[inline]
-fn stats<T: Real>(x: &[T], y: &[T], h: usize, w: usize, r: usize, c: usize) -> [f64; 5] {
-    let mut s = [0f64; 5];
-    for dr in -1..=1isize {
-        let rr = reflect(r as isize + dr, h) * w;
-        for dc in -1..=1isize {
-            let k = rr + reflect(c as isize + dc, w);
-            let (a, b) = (x[k].to_f64(), y[k].to_f64());
-            s[0] += a;
-            s[1] += b;
-            s[2] += a * a;
-            s[3] += b * b;
-            s[4] += a * b;
+/// The adjoint of `sum3`: a[j] = g[j-1] + g[j] + g[j+1] (each inside the row), plus g[0] once
+/// more at j = 1 and g[n-1] once more at j = n-2 (the reflected taps).
+#[inline(always)]
+fn sum3_adjoint(g: &[f64], a: &mut [f64], n: usize, stride: usize) {
+    let at = |i: usize| g[i * stride];
+    for j in 0..n {
+        let mut s = at(j);
+        if j >= 1 {
+            s += at(j - 1);
+        }
+        if j + 1 < n {
+            s += at(j + 1);
+        }
+        a[j * stride] = s;
+    }
+    a[stride] += at(0);
+    a[(n - 2) * stride] += at(n - 1);
+}
+
+/// The reflect-padded 3x3 box SUM of an (h, w) plane (rows, then columns; `tmp` is scratch).
+fn box_sum(v: &[f64], out: &mut [f64], tmp: &mut [f64], h: usize, w: usize) {
+    for (src, dst) in v.chunks_exact(w).zip(tmp.chunks_exact_mut(w)) {
+        sum3(src, dst, w, 1);
+    }
+    // Down the columns, a whole row at a time so the adds run along contiguous rows.
+    let row = |r: usize| &tmp[r * w..][..w];
+    for r in 0..h {
+        let (up, down) = match r {
+            0 => (1, 1),
+            _ if r == h - 1 => (h - 2, h - 2),
+            _ => (r - 1, r + 1),
+        };
+        for (((o, &a), &b), &c) in out[r * w..][..w]
+            .iter_mut()
+            .zip(row(up))
+            .zip(row(r))
+            .zip(row(down))
+        {
+            *o = a + b + c;
         }
     }
-    s.map(|v| v / 9.0)
 }
 
-/// (A, B, C, D) of the index from the window statistics.
-#[inline]
-fn terms(s: [f64; 5]) -> (f64, f64, f64, f64) {
-    let [mx, my, exx, eyy, exy] = s;
+/// The adjoint of `box_sum`.
+fn box_sum_adjoint(g: &[f64], out: &mut [f64], tmp: &mut [f64], h: usize, w: usize) {
+    for c in 0..w {
+        sum3_adjoint(&g[c..], &mut tmp[c..], h, w);
+    }
+    for (src, dst) in tmp.chunks_exact(w).zip(out.chunks_exact_mut(w)) {
+        sum3_adjoint(src, dst, w, 1);
+    }
+}
+
+/// One plane's window statistics as five maps, each the 3x3 box mean of x, y, x^2, y^2, xy:
+/// `m` holds [mx | my | Exx | Eyy | Exy], each h * w long. Separable box sums along contiguous
+/// rows, in f64: the variances Exx - mx^2 cancel, and in f32 that cost 1e-5 of the index. They
+/// replaced a 3x3 window per pixel, with reflect arithmetic per tap.
+fn plane_stats<T: Real>(x: &[T], y: &[T], h: usize, w: usize, m: &mut [f64], tmp: &mut [f64]) {
+    let n = h * w;
+    let (prod, rest) = tmp.split_at_mut(n);
+    let ninth = 1.0 / 9.0;
+    for k in 0..5 {
+        for (i, p) in prod.iter_mut().enumerate() {
+            let (a, b) = (x[i].to_f64(), y[i].to_f64());
+            *p = match k {
+                0 => a,
+                1 => b,
+                2 => a * a,
+                3 => b * b,
+                _ => a * b,
+            };
+        }
+        let out = &mut m[k * n..][..n];
+        box_sum(prod, out, &mut rest[..n], h, w);
+        for v in out.iter_mut() {
+            *v = *v * ninth;
+        }
+    }
+}
+
+/// (A, B, C, D) of the index from one pixel's window statistics.
+#[inline(always)]
+fn terms(mx: f64, my: f64, exx: f64, eyy: f64, exy: f64) -> (f64, f64, f64, f64) {
     (
         2.0 * mx * my + C1,
         2.0 * (exy - mx * my) + C2,
@@ -97,70 +158,77 @@ fn terms(s: [f64; 5]) -> (f64, f64, f64, f64) {
     )
 }
 
+/// Per-worker scratch: the five statistic maps and two planes of work space (four more in the
+/// backward, for the window gradients).
+fn scratch(n: usize, maps: usize) -> Vec<f64> {
+    vec![0.0; maps * n]
+}
+
 fn forward<T: Real>(x: &[T], y: &[T], h: usize, w: usize) -> Vec<T> {
     let n = h * w;
     let mut out = vec![T::ZERO; x.len()];
-    out.par_chunks_mut(n).enumerate().for_each(|(pl, o)| {
-        let (xp, yp) = (&x[pl * n..][..n], &y[pl * n..][..n]);
-        for r in 0..h {
-            for c in 0..w {
-                let (a, b, cc, d) = terms(stats(xp, yp, h, w, r, c));
-                o[r * w + c] = T::from_f64((0.5 - 0.5 * a * b / (cc * d)).clamp(0.0, 1.0));
+    out.par_chunks_mut(n).enumerate().for_each_init(
+        || scratch(n, 7),
+        |buf, (pl, o)| {
+            let (xp, yp) = (&x[pl * n..][..n], &y[pl * n..][..n]);
+            let (m, tmp) = buf.split_at_mut(5 * n);
+            plane_stats(xp, yp, h, w, m, tmp);
+            for (i, o) in o.iter_mut().enumerate() {
+                let (a, b, c, d) = terms(m[i], m[n + i], m[2 * n + i], m[3 * n + i], m[4 * n + i]);
+                *o = T::from_f64((0.5 - 0.5 * a * b / (c * d)).clamp(0.0, 1.0));
             }
-        }
-    });
+        },
+    );
     out
 }
 
-/// Gradients (dx, dy) packed one after the other.
+/// Gradients (dx, dy) packed one after the other: each pixel's gradient with respect to its
+/// window's five statistics (zero where the output is clamped), taken back through the box
+/// mean's adjoint to the pixels the window averaged.
 fn backward<T: Real>(x: &[T], y: &[T], g: &[T], h: usize, w: usize) -> Vec<T> {
     let n = h * w;
-    let planes = x.len() / n;
     let mut out = vec![T::ZERO; 2 * x.len()];
     let (dx, dy) = out.split_at_mut(x.len());
     dx.par_chunks_mut(n)
         .zip(dy.par_chunks_mut(n))
         .enumerate()
-        .for_each(|(pl, (dxp, dyp))| {
-            debug_assert!(pl < planes);
-            let (xp, yp, gp) = (&x[pl * n..][..n], &y[pl * n..][..n], &g[pl * n..][..n]);
-            // Accumulated window gradients with respect to mx, my, Exx (= Eyy's), Exy.
-            let mut acc = vec![[0f64; 4]; n];
-            for r in 0..h {
-                for c in 0..w {
-                    let s = stats(xp, yp, h, w, r, c);
-                    let (a, b, cc, d) = terms(s);
-                    let idx = a * b / (cc * d);
-                    let out = 0.5 - 0.5 * idx;
-                    if !(out > 0.0 && out < 1.0) {
-                        continue; // clamped: no gradient
-                    }
-                    let up = -0.5 * gp[r * w + c].to_f64();
-                    let (mx, my) = (s[0], s[1]);
-                    let (da, db, dc, dd) = (b / (cc * d), a / (cc * d), -idx / cc, -idx / d);
-                    let gmx = up * (2.0 * my * (da - db) + 2.0 * mx * (dc - dd));
-                    let gmy = up * (2.0 * mx * (da - db) + 2.0 * my * (dc - dd));
-                    let (gd, gxy) = (up * dd, up * 2.0 * db);
-                    for dr in -1..=1isize {
-                        let rr = reflect(r as isize + dr, h) * w;
-                        for dcol in -1..=1isize {
-                            let k = rr + reflect(c as isize + dcol, w);
-                            let e = &mut acc[k];
-                            e[0] += gmx;
-                            e[1] += gmy;
-                            e[2] += gd;
-                            e[3] += gxy;
-                        }
-                    }
+        .for_each_init(
+            || scratch(n, 11),
+            |buf, (pl, (dxp, dyp))| {
+                let (xp, yp, gp) = (&x[pl * n..][..n], &y[pl * n..][..n], &g[pl * n..][..n]);
+                let (m, rest) = buf.split_at_mut(5 * n);
+                let (wg, tmp) = rest.split_at_mut(4 * n);
+                plane_stats(xp, yp, h, w, m, tmp);
+                // Window gradients with respect to mx, my, Exx (= Eyy's), Exy.
+                for i in 0..n {
+                    let (mx, my) = (m[i], m[n + i]);
+                    let (a, b, c, d) = terms(mx, my, m[2 * n + i], m[3 * n + i], m[4 * n + i]);
+                    let idx = a * b / (c * d);
+                    let v = 0.5 - 0.5 * idx;
+                    let live = v > 0.0 && v < 1.0; // clamped: no gradient
+                    let up = if live { -0.5 * gp[i].to_f64() } else { 0.0 };
+                    let (da, db) = (b / (c * d), a / (c * d));
+                    let (dc, dd) = (-idx / c, -idx / d);
+                    wg[i] = up * (2.0 * my * (da - db) + 2.0 * mx * (dc - dd));
+                    wg[n + i] = up * (2.0 * mx * (da - db) + 2.0 * my * (dc - dd));
+                    wg[2 * n + i] = up * dd;
+                    wg[3 * n + i] = up * 2.0 * db;
                 }
-            }
-            for k in 0..n {
-                let (a, b) = (xp[k].to_f64(), yp[k].to_f64());
-                let e = acc[k];
-                dxp[k] = T::from_f64((e[0] + 2.0 * a * e[2] + b * e[3]) / 9.0);
-                dyp[k] = T::from_f64((e[1] + 2.0 * b * e[2] + a * e[3]) / 9.0);
-            }
-        });
+                // Back through the box: each map's adjoint, in place of the map.
+                let (plane, work) = tmp.split_at_mut(n);
+                for k in 0..4 {
+                    let map = &mut wg[k * n..][..n];
+                    box_sum_adjoint(map, plane, &mut work[..n], h, w);
+                    map.copy_from_slice(plane);
+                }
+                for k in 0..n {
+                    let (a, b) = (xp[k].to_f64(), yp[k].to_f64());
+                    let (e0, e1, e2, e3) = (wg[k], wg[n + k], wg[2 * n + k], wg[3 * n + k]);
+                    dxp[k] = T::from_f64((e0 + 2.0 * a * e2 + b * e3) / 9.0);
+                    dyp[k] = T::from_f64((e1 + 2.0 * b * e2 + a * e3) / 9.0);
+                }
+            },
+        );
     out
 }
 
