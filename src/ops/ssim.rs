@@ -1,11 +1,12 @@
 //! SSIM dissimilarity (1 - SSIM) / 2, clamped to [0, 1], per pixel and channel over reflect-padded
-//! 3x3 windows (Monodepth2's SSIM, the paper's RGB term): a fused op (window statistics, the
-//! index and its backward in one pass each) and the plain candle composition it is tested against.
+//! 3x3 windows (Monodepth2's SSIM, the paper's RGB term): a fused op (the window statistics as
+//! separable box sums per plane, then the index; the backward back through the box's adjoint) and
+//! the plain candle composition it is tested against.
 //!
 //! Backward: with per-window means mx, my and second moments Exx, Eyy, Exy,
 //! S = A B / (C D), A = 2 mx my + c1, B = 2 (Exy - mx my) + c2, C = mx^2 + my^2 + c1,
-//! D = Exx - mx^2 + Eyy - my^2 + c2; each window's gradient with respect to its five statistics is
-//! scattered back to the pixels it averaged (the adjoint of the reflect-padded box).
+//! D = Exx - mx^2 + Eyy - my^2 + c2; each window's gradient with respect to its five statistics
+//! goes back to the pixels it averaged through the adjoint of the reflect-padded box.
 
 use super::eltwise::{dispatch, fast_ok, Kernel, Real};
 use candle_core::{CpuStorage, CustomOp2, CustomOp3, Layout, Result, Shape, Tensor};
