@@ -143,7 +143,7 @@ fn plane_stats<T: Real>(x: &[T], y: &[T], h: usize, w: usize, m: &mut [f64], tmp
         let out = &mut m[k * n..][..n];
         box_sum(prod, out, &mut rest[..n], h, w);
         for v in out.iter_mut() {
-            *v = *v * ninth;
+            *v *= ninth;
         }
     }
 }
