@@ -159,17 +159,12 @@ fn terms(mx: f64, my: f64, exx: f64, eyy: f64, exy: f64) -> (f64, f64, f64, f64)
     )
 }
 
-/// Per-worker scratch: the five statistic maps and two planes of work space (four more in the
-/// backward, for the window gradients).
-fn scratch(n: usize, maps: usize) -> Vec<f64> {
-    vec![0.0; maps * n]
-}
-
 fn forward<T: Real>(x: &[T], y: &[T], h: usize, w: usize) -> Vec<T> {
     let n = h * w;
     let mut out = vec![T::ZERO; x.len()];
     out.par_chunks_mut(n).enumerate().for_each_init(
-        || scratch(n, 7),
+        // Per worker: the five statistic maps and two planes of work space.
+        || vec![0.0f64; 7 * n],
         |buf, (pl, o)| {
             let (xp, yp) = (&x[pl * n..][..n], &y[pl * n..][..n]);
             let (m, tmp) = buf.split_at_mut(5 * n);
@@ -194,7 +189,8 @@ fn backward<T: Real>(x: &[T], y: &[T], g: &[T], h: usize, w: usize) -> Vec<T> {
         .zip(dy.par_chunks_mut(n))
         .enumerate()
         .for_each_init(
-            || scratch(n, 11),
+            // Per worker: the statistic maps, four window-gradient maps, two work planes.
+            || vec![0.0f64; 11 * n],
             |buf, (pl, (dxp, dyp))| {
                 let (xp, yp, gp) = (&x[pl * n..][..n], &y[pl * n..][..n], &g[pl * n..][..n]);
                 let (m, rest) = buf.split_at_mut(5 * n);
