@@ -80,7 +80,7 @@ fn nan_max<T: Real>(a: T, v: T) -> T {
 /// output columns are one contiguous run of a phase; both passes then run along contiguous
 /// slices with no comparison waiting on another (they vectorise). A window scanned element by
 /// element, with its index, took 36 ms per call on ResNet18's 32x32x64x64 stem output (the first
-/// separable version, still branching on the index), this 7.6 ms (one thread).
+/// separable version, still branching on the index), this 7.6-8.5 ms (one thread, two runs).
 fn plane_max<T: Real>(
     g: &PoolGeom,
     rows: &[(usize, usize)],

@@ -148,14 +148,17 @@ fn bwd<T: Real>(
     want_src: bool,
 ) -> (Vec<T>, Vec<T>, Vec<T>) {
     let n = u.len() / b;
-    // Without the source's gradient, each image's chunk of it is empty (the zip below still
-    // pairs images with their coordinates' gradients).
-    let per_img = if want_src { c * h * w } else { 0 };
-    let mut dsrc = vec![T::ZERO; b * per_img];
+    let mut dsrc = if want_src {
+        vec![T::ZERO; b * c * h * w]
+    } else {
+        Vec::new()
+    };
     let mut du = vec![T::ZERO; b * n];
     let mut dv = vec![T::ZERO; b * n];
+    // Without the source's gradient each image's share of it is empty; the zip below still pairs
+    // images with their coordinates' gradients.
     let chunks: Vec<&mut [T]> = if want_src {
-        dsrc.chunks_mut(per_img).collect()
+        dsrc.chunks_mut(c * h * w).collect()
     } else {
         (0..b).map(|_| <&mut [T]>::default()).collect()
     };
