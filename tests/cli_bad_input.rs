@@ -353,3 +353,36 @@ fn export_vo_needs_the_run_folder_and_halves_the_weights() {
         "f16 / f32 size ratio {ratio}"
     );
 }
+
+/// `vo-teacher` refuses a missing dataset (naming it) and weights trained with true poses (the
+/// teacher must be label-free).
+#[test]
+fn vo_teacher_refuses_missing_data_and_supervised_weights() {
+    let t = tempfile::tempdir().unwrap();
+    let root = Path::new(env!("CARGO_MANIFEST_DIR"));
+    let missing = t.path().join("no-such-dataset");
+    let out = t.path().join("teacher.csv");
+    fails_cleanly(
+        &[
+            "vo-teacher",
+            "--dataset",
+            missing.to_str().unwrap(),
+            "--out",
+            out.to_str().unwrap(),
+        ],
+        &["no-such-dataset"],
+    );
+    let supervised = root.join("assets/vo/baselines/supervised-baseline-cpu/model.safetensors");
+    fails_cleanly(
+        &[
+            "vo-teacher",
+            "--weights",
+            supervised.to_str().unwrap(),
+            "--dataset",
+            missing.to_str().unwrap(),
+            "--out",
+            out.to_str().unwrap(),
+        ],
+        &["photometric"],
+    );
+}

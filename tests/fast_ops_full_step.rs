@@ -54,6 +54,7 @@ fn batch(b: usize, h: usize, w: usize, input: CueSet, dev: &Device) -> Batch {
         next,
         input,
         true_motions: Some((vec![[0.01, -0.2, 0.05]; b], vec![[-0.02, -0.22, -0.1]; b])),
+        teacher_motions: None,
     }
 }
 
@@ -113,6 +114,7 @@ fn grads(
         next: f64(&bt.next),
         input: f64(&bt.input),
         true_motions: bt.true_motions,
+        teacher_motions: None,
     };
     let rays = [PixelRays::new(w, h, 70.0, DType::F64, &dev).unwrap()];
     let noise = Tensor::zeros((b, 1, h, w), DType::F64, &dev).unwrap();

@@ -212,20 +212,25 @@ fn tiny_config(dataset: &Path, out: &Path, supervision: &str) -> VoConfig {
     VoConfig::from_toml(&text, "test").unwrap()
 }
 
-/// Copies the tiny dataset without its pose files: unsupervised training must not need them.
-#[test]
-fn unsupervised_training_runs_without_pose_files_and_resumes() {
-    let src = tiny_dataset();
-    let tmp = tempfile::tempdir().unwrap();
-    let ds = tmp.path().join("no-poses");
+/// A copy of the tiny dataset without its pose files, in `dir`.
+fn copy_without_poses(dir: &Path) -> PathBuf {
+    let ds = dir.join("no-poses");
     std::fs::create_dir_all(&ds).unwrap();
-    for e in std::fs::read_dir(&src).unwrap() {
+    for e in std::fs::read_dir(tiny_dataset()).unwrap() {
         let p = e.unwrap().path();
         let name = p.file_name().unwrap().to_string_lossy().to_string();
         if !name.starts_with("poses-") {
             std::fs::copy(&p, ds.join(&name)).unwrap();
         }
     }
+    ds
+}
+
+/// Copies the tiny dataset without its pose files: unsupervised training must not need them.
+#[test]
+fn unsupervised_training_runs_without_pose_files_and_resumes() {
+    let tmp = tempfile::tempdir().unwrap();
+    let ds = copy_without_poses(tmp.path());
     let out = tmp.path().join("run");
     let cfg = tiny_config(&ds, &out, "photometric");
     let opts = |n| uvonav::vo::train::RunOptions {
@@ -248,6 +253,75 @@ fn unsupervised_training_runs_without_pose_files_and_resumes() {
     .err()
     .unwrap();
     assert!(format!("{e:#}").contains("pose"), "{e:#}");
+}
+
+/// Self-distillation without labels: a teacher labels the pose-less copy from a photometric
+/// run's weights (its labels beat that network's own estimates against the truth, which only the
+/// check here reads), and a distilled run trains on them, still without the pose files.
+#[test]
+fn distilled_training_runs_on_teacher_motions_without_pose_files() {
+    use uvonav::vo::eval::{predict_pairs, trajectories};
+    use uvonav::vo::teacher::{label_dataset, load_teacher};
+    let tmp = tempfile::tempdir().unwrap();
+    let ds = copy_without_poses(tmp.path());
+    let opts = uvonav::vo::train::RunOptions {
+        max_steps: None,
+        quiet: true,
+    };
+    let photo = tiny_config(&ds, &tmp.path().join("photo"), "photometric");
+    uvonav::vo::train::run(&photo, &opts).unwrap();
+    let dev = Device::Cpu;
+    let (_vm, net) = uvonav::vo::train::load_net(
+        &photo.model,
+        &tmp.path().join("photo/model.safetensors"),
+        &dev,
+    )
+    .unwrap();
+    let data = VoData::load(&ds, false, None).unwrap();
+    let file = tmp.path().join("teacher.csv");
+    let n = label_dataset(&net, &photo, &data, 10, "test", &file, true).unwrap();
+    let pairs: Vec<(usize, usize)> = trajectories(&data)
+        .into_iter()
+        .flat_map(|r| (r.start..r.end - 1).map(|i| (i, i + 1)))
+        .collect();
+    assert_eq!(n, pairs.len());
+    // Labelling again finds nothing left to do and changes nothing.
+    let before = std::fs::read_to_string(&file).unwrap();
+    assert_eq!(
+        label_dataset(&net, &photo, &data, 10, "test", &file, true).unwrap(),
+        n
+    );
+    assert_eq!(std::fs::read_to_string(&file).unwrap(), before);
+    let teacher = load_teacher(&file, data.frames.len()).unwrap();
+    // The check against the truth (the dataset with its poses; the run never saw them).
+    let truth = VoData::load(&tiny_dataset(), true, None).unwrap();
+    let (net_est, _) = predict_pairs(&net, &data, &pairs, 16, photo.loss.edge_sigma).unwrap();
+    let err = |m: [f32; 3], t: [f32; 3]| ((m[0] - t[0]).powi(2) + (m[1] - t[1]).powi(2)).sqrt();
+    let (mut e_teacher, mut e_net) = (0f32, 0f32);
+    for (&(_, b), m) in pairs.iter().zip(&net_est) {
+        let t = truth.true_motion(b).unwrap();
+        e_teacher += err(teacher[b].unwrap(), t);
+        e_net += err(*m, t);
+    }
+    let k = pairs.len() as f32;
+    let (e_teacher, e_net) = (100.0 * e_teacher / k, 100.0 * e_net / k);
+    eprintln!("per step: teacher {e_teacher:.2} cm, network {e_net:.2} cm ({k} steps)");
+    assert!(
+        e_teacher < 3.0 && e_teacher < 0.5 * e_net,
+        "teacher {e_teacher:.2} cm, network {e_net:.2} cm per step"
+    );
+    // The distilled run trains on the teacher alone (no pose file) and logs both losses.
+    let mut cfg = tiny_config(&ds, &tmp.path().join("distilled"), "distilled");
+    let e = uvonav::vo::train::run(&cfg, &opts).err().unwrap();
+    assert!(format!("{e:#}").contains("train.teacher"), "{e:#}");
+    cfg.train.teacher = Some(file);
+    let s = uvonav::vo::train::run(&cfg, &opts).unwrap();
+    assert!(s.finished && s.state.last_loss.is_finite());
+    let csv = std::fs::read_to_string(tmp.path().join("distilled/losses.csv")).unwrap();
+    for row in csv.lines().skip(1) {
+        let distill: f32 = row.rsplit(',').next().unwrap().parse().unwrap();
+        assert!(distill.is_finite() && distill > 0.0, "{row}");
+    }
 }
 
 /// Test-time refinement from a start 2 cm / 0.03 rad off lands within 1 cm and 0.01 rad of the

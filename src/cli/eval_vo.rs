@@ -115,6 +115,12 @@ pub fn run(a: Args) -> Result<()> {
             (_, crate::vo::config::Supervision::SupervisedBaseline) => {
                 "SUPERVISED BASELINE (trained with true poses)"
             }
+            (crate::vo::net::HeadKind::CpNet, crate::vo::config::Supervision::Distilled) => {
+                "CP-Net (distilled from its refinement teacher, no labels)"
+            }
+            (crate::vo::net::HeadKind::Regression, crate::vo::config::Supervision::Distilled) => {
+                "regression-head net (baseline; distilled from the refinement teacher, no labels)"
+            }
             (crate::vo::net::HeadKind::CpNet, _) => "CP-Net",
             (crate::vo::net::HeadKind::Regression, _) => "regression-head net (baseline)",
         },

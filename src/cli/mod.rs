@@ -9,6 +9,7 @@ mod gen_dataset;
 mod render;
 mod scene;
 mod train_vo;
+mod vo_teacher;
 
 use anyhow::Result;
 use clap::{Parser, Subcommand};
@@ -42,6 +43,9 @@ enum Command {
     EvalVo(eval_vo::Args),
     /// Stage I: a run's weights as a compact folder to ship (f16 parameters, config, meta, losses).
     ExportVo(export_vo::Args),
+    /// Stage I: label a dataset's steps with the refinement seeded by unsupervised VO (no labels),
+    /// the targets of a distilled run.
+    VoTeacher(vo_teacher::Args),
 }
 
 pub fn run() -> Result<()> {
@@ -54,6 +58,7 @@ pub fn run() -> Result<()> {
         Command::TrainVo(a) => train_vo::run(a),
         Command::EvalVo(a) => eval_vo::run(a),
         Command::ExportVo(a) => export_vo::run(a),
+        Command::VoTeacher(a) => vo_teacher::run(a),
     }
 }
 

@@ -13,6 +13,11 @@ pub enum Supervision {
     /// The method: the reprojection loss only, no pose label anywhere.
     #[serde(rename = "photometric")]
     Photometric,
+    /// Not in the paper, still no label: the reprojection loss plus `loss.distill` times the
+    /// error against a teacher's motions (`train.teacher`, written by `uvonav vo-teacher`: the
+    /// test-time refinement seeded by photometrically trained weights).
+    #[serde(rename = "distilled")]
+    Distilled,
     /// BASELINE ONLY: L1 on the true relative poses (the supervised-VO comparison). Reads the
     /// dataset's pose files; never the default.
     #[serde(rename = "supervised-baseline")]
@@ -45,6 +50,9 @@ pub struct TrainConfig {
     /// Only the dataset's first chunks (tiny runs and tests).
     #[serde(default)]
     pub max_chunks: Option<usize>,
+    /// The teacher motions of a distilled run (`uvonav vo-teacher`), labelling the dataset.
+    #[serde(default)]
+    pub teacher: Option<PathBuf>,
 }
 
 impl Default for TrainConfig {
@@ -62,6 +70,7 @@ impl Default for TrainConfig {
             checkpoint_every: 200,
             samples_per_epoch: None,
             max_chunks: None,
+            teacher: None,
         }
     }
 }

@@ -134,6 +134,8 @@ pub struct Batch {
     pub input: Tensor,
     /// True motions of (t-1 -> t) and (t -> t+1) when the data has poses (baselines only).
     pub true_motions: Option<TrueMotions>,
+    /// A distilled run's teacher motions of the same steps (no labels; see `vo::teacher`).
+    pub teacher_motions: Option<TrueMotions>,
 }
 
 pub fn make_batch(
@@ -189,6 +191,7 @@ pub fn make_batch(
         input: Tensor::from_vec(inp, (2 * b, 2 * input.channels(), h, w), dev)?
             .to_dtype(DType::F32)?,
         true_motions,
+        teacher_motions: None,
     })
 }
 

@@ -42,6 +42,9 @@ pub struct LossConfig {
     pub volume_std_ceiling_bins: f64,
     /// The weight of the floor's and the ceiling's hinges.
     pub volume_std_weight: f64,
+    /// `supervision = "distilled"` only: the weight of the error against the teacher's motions
+    /// (L1, plus the bins' cross-entropy for CP-Net) beside the reprojection loss.
+    pub distill: f64,
 }
 
 impl Default for LossConfig {
@@ -60,6 +63,7 @@ impl Default for LossConfig {
             volume_std_floor_bins: 0.0,
             volume_std_ceiling_bins: 0.0,
             volume_std_weight: 0.0,
+            distill: 1.0,
         }
     }
 }

@@ -10,5 +10,6 @@ pub mod loss;
 pub mod net;
 pub mod optim;
 pub mod refine;
+pub mod teacher;
 pub mod train;
 pub mod traj;

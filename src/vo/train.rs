@@ -1,18 +1,20 @@
 //! `uvonav train-vo`: stage I training. One step takes a batch of triples (t-1, t, t+1), runs
 //! CP-Net on the pairs (t-1, t) and (t, t+1) in one batch, warps both neighbours into t with the
-//! predicted poses and minimises the reprojection loss (or, for the labelled supervised baseline
-//! only, the L1 error against the true poses).
+//! predicted poses and minimises the reprojection loss (plus, for a distilled run, the error
+//! against a teacher's motions from the label-free refinement; or, for the labelled supervised
+//! baseline only, the error against the true poses).
 //!
 //! A run folder holds the resolved config, checkpoints (`model-<step>.safetensors` with the
 //! optimiser state beside it, committed by `state.json`, written last), `losses.csv` and
 //! `loss.png`. Starting again on the same folder resumes from the last checkpoint.
 
 use super::config::{Supervision, VoConfig};
-use super::data::{make_batch, Batch, VoData};
+use super::data::{make_batch, Batch, TrueMotions, VoData};
 use super::geometry::{MotionBatch, PixelRays};
 use super::loss::{cue_pyramid, reprojection_loss, volume_spread_penalty, LossConfig, Source};
-use super::net::{CpNet, NetConfig};
+use super::net::{CpNet, NetConfig, PoseOutput};
 use super::optim::Optimizer;
+use super::teacher::{load_teacher, TeacherMotions};
 use crate::dataset::format::write_atomic;
 use crate::progress::Progress;
 use anyhow::{bail, Context, Result};
@@ -78,9 +80,10 @@ pub struct StepStats {
     pub loss: f32,
     pub valid_fraction: f32,
     pub automasked_fraction: f32,
+    /// The distilled run's loss against its teacher's motions (0 otherwise).
+    pub distill_loss: f32,
 }
 
-/// The loss of one batch (before backward).
 /// Two-hot targets (rows, bins): each value split linearly between its two neighbouring bin
 /// centres (values outside the range go to the end bin).
 fn two_hot(
@@ -106,6 +109,7 @@ fn two_hot(
     Ok(Tensor::from_vec(v, (rows, n), dev)?.to_dtype(dtype)?)
 }
 
+/// The loss of one batch (before backward).
 pub fn step_loss(
     net: &CpNet,
     batch: &Batch,
@@ -114,8 +118,45 @@ pub fn step_loss(
     supervision: Supervision,
     tie_noise: &Tensor,
 ) -> Result<(Tensor, StepStats)> {
-    let b = batch.mid.dim(0)?;
     let out = net.forward(&batch.input)?;
+    match supervision {
+        Supervision::Photometric => photometric_loss(net, &out, batch, rays, loss_cfg, tie_noise),
+        Supervision::Distilled => {
+            let Some((a, c)) = &batch.teacher_motions else {
+                bail!("a distilled run needs teacher motions for every batch (train.teacher)");
+            };
+            let (photo, mut stats) = photometric_loss(net, &out, batch, rays, loss_cfg, tie_noise)?;
+            let labels = label_loss(net, &out, a, c, batch.mid.device())?;
+            stats.distill_loss = labels.to_dtype(DType::F32)?.to_scalar::<f32>()?;
+            Ok(((photo + (labels * loss_cfg.distill)?)?, stats))
+        }
+        Supervision::SupervisedBaseline => {
+            let Some((a, c)) = &batch.true_motions else {
+                bail!("the supervised baseline needs the dataset's pose files");
+            };
+            let loss = label_loss(net, &out, a, c, batch.mid.device())?;
+            let stats = StepStats {
+                loss: loss.to_dtype(DType::F32)?.to_scalar::<f32>()?,
+                valid_fraction: 1.0,
+                automasked_fraction: 0.0,
+                distill_loss: 0.0,
+            };
+            Ok((loss, stats))
+        }
+    }
+}
+
+/// The reprojection loss of the network's poses over the loss pyramid, plus the LM volumes'
+/// spread penalty when configured. Its stats' `loss` is the reprojection loss alone.
+fn photometric_loss(
+    net: &CpNet,
+    out: &PoseOutput,
+    batch: &Batch,
+    rays: &[PixelRays],
+    loss_cfg: &LossConfig,
+    tie_noise: &Tensor,
+) -> Result<(Tensor, StepStats)> {
+    let b = batch.mid.dim(0)?;
     let part = |t: &Tensor, start: usize| t.narrow(0, start, b);
     let half = |start: usize| -> candle_core::Result<MotionBatch> {
         Ok(MotionBatch {
@@ -126,112 +167,114 @@ pub fn step_loss(
     };
     // (t-1 -> t) is t's pose in t-1's frame; the source t-1 in t's frame is its inverse.
     let (prev_to_mid, mid_to_next) = (half(0)?, half(b)?);
-    match supervision {
-        Supervision::Photometric => {
-            let (inv_prev, next) = (prev_to_mid.inverse()?, mid_to_next);
-            let levels = rays.len().min(loss_cfg.scales.max(1));
-            let pyr = |t: &Tensor| cue_pyramid(t, levels);
-            let (prev, mid, nextc) = (pyr(&batch.prev)?, pyr(&batch.mid)?, pyr(&batch.next)?);
-            let mut total: Option<Tensor> = None;
-            let mut stats = StepStats::default();
-            for l in 0..mid.len() {
-                let sources = [
-                    Source {
-                        cues: &prev[l],
-                        pose_in_target: inv_prev.clone(),
-                    },
-                    Source {
-                        cues: &nextc[l],
-                        pose_in_target: next.clone(),
-                    },
-                ];
-                let (_, _, h, w) = mid[l].dims4()?;
-                let noise_l = if l == 0 {
-                    tie_noise.clone()
-                } else {
-                    tie_noise.narrow(2, 0, h)?.narrow(3, 0, w)?.contiguous()?
-                };
-                let out = reprojection_loss(&rays[l], &mid[l], &sources, loss_cfg, &noise_l)?;
-                if l == 0 {
-                    stats.valid_fraction = out.valid_fraction;
-                    stats.automasked_fraction = out.automasked_fraction;
-                }
-                total = Some(match total {
-                    None => out.loss,
-                    Some(t) => (t + out.loss)?,
-                });
-            }
-            let loss = (total.expect("at least one level") / mid.len() as f64)?;
-            // The logged loss is the reprojection loss alone, comparable across runs with and
-            // without the volume floor.
-            stats.loss = loss.to_dtype(DType::F32)?.to_scalar::<f32>()?;
-            let loss = match &out.logits {
-                Some(logits)
-                    if loss_cfg.volume_std_weight > 0.0
-                        && (loss_cfg.volume_std_floor_bins > 0.0
-                            || loss_cfg.volume_std_ceiling_bins > 0.0) =>
-                {
-                    let spread = volume_spread_penalty(
-                        logits,
-                        &net.cfg.bins,
-                        loss_cfg.volume_std_floor_bins,
-                        loss_cfg.volume_std_ceiling_bins,
-                        loss_cfg.volume_std_weight,
-                    )?;
-                    (loss + spread)?
-                }
-                _ => loss,
-            };
-            Ok((loss, stats))
+    let (inv_prev, next) = (prev_to_mid.inverse()?, mid_to_next);
+    let levels = rays.len().min(loss_cfg.scales.max(1));
+    let pyr = |t: &Tensor| cue_pyramid(t, levels);
+    let (prev, mid, nextc) = (pyr(&batch.prev)?, pyr(&batch.mid)?, pyr(&batch.next)?);
+    let mut total: Option<Tensor> = None;
+    let mut stats = StepStats::default();
+    for l in 0..mid.len() {
+        let sources = [
+            Source {
+                cues: &prev[l],
+                pose_in_target: inv_prev.clone(),
+            },
+            Source {
+                cues: &nextc[l],
+                pose_in_target: next.clone(),
+            },
+        ];
+        let (_, _, h, w) = mid[l].dims4()?;
+        let noise_l = if l == 0 {
+            tie_noise.clone()
+        } else {
+            tie_noise.narrow(2, 0, h)?.narrow(3, 0, w)?.contiguous()?
+        };
+        let out = reprojection_loss(&rays[l], &mid[l], &sources, loss_cfg, &noise_l)?;
+        if l == 0 {
+            stats.valid_fraction = out.valid_fraction;
+            stats.automasked_fraction = out.automasked_fraction;
         }
-        Supervision::SupervisedBaseline => {
-            let Some((a, c)) = &batch.true_motions else {
-                bail!("the supervised baseline needs the dataset's pose files");
-            };
-            let dev = batch.mid.device();
-            let truth = MotionBatch::from_rows(
-                &[a.as_slice(), c.as_slice()].concat(),
-                batch.mid.dtype(),
-                dev,
-            )?;
-            let l1 = |p: &Tensor, t: &Tensor| (p - t)?.abs()?.mean_all();
-            let m = &out.motion;
-            let l1_sum =
-                ((l1(&m.dx, &truth.dx)? + l1(&m.dz, &truth.dz)?)? + l1(&m.dyaw, &truth.dyaw)?)?;
-            // CP-Net's heads are trained as classifiers over their bins: cross-entropy against a
-            // two-hot target (the true value split between its two neighbouring bins), plus the
-            // L1 of the expectation. L1 alone collapses: it first pulls every expectation to the
-            // median motion, the softmax saturates on one bin there, and its gradient
-            // p_i (v_i - E) vanishes before the heads learn to tell the actions apart.
-            let loss = match &out.logits {
-                None => l1_sum,
-                Some(logits) => {
-                    let rows = [a.as_slice(), c.as_slice()].concat();
-                    let bins = &net.cfg.bins;
-                    let mut ce = l1_sum;
-                    for (comp, (bin, lg)) in [&bins.lateral, &bins.forward, &bins.yaw]
-                        .into_iter()
-                        .zip(logits)
-                        .enumerate()
-                    {
-                        let target = two_hot(bin, rows.iter().map(|r| r[comp]), lg.dtype(), dev)?;
-                        let shifted = lg.broadcast_sub(&lg.max_keepdim(1)?.detach())?;
-                        let log_p =
-                            shifted.broadcast_sub(&shifted.exp()?.sum_keepdim(1)?.log()?)?;
-                        let term = (target * log_p)?.sum(1)?.mean_all()?.neg()?;
-                        ce = (ce + term)?;
-                    }
-                    ce
-                }
-            };
-            let stats = StepStats {
-                loss: loss.to_dtype(DType::F32)?.to_scalar::<f32>()?,
-                valid_fraction: 1.0,
-                automasked_fraction: 0.0,
-            };
-            Ok((loss, stats))
-        }
+        total = Some(match total {
+            None => out.loss,
+            Some(t) => (t + out.loss)?,
+        });
     }
+    let loss = (total.expect("at least one level") / mid.len() as f64)?;
+    // The logged loss is the reprojection loss alone, comparable across runs with and
+    // without the volume floor.
+    stats.loss = loss.to_dtype(DType::F32)?.to_scalar::<f32>()?;
+    let loss = match &out.logits {
+        Some(logits)
+            if loss_cfg.volume_std_weight > 0.0
+                && (loss_cfg.volume_std_floor_bins > 0.0
+                    || loss_cfg.volume_std_ceiling_bins > 0.0) =>
+        {
+            let spread = volume_spread_penalty(
+                logits,
+                &net.cfg.bins,
+                loss_cfg.volume_std_floor_bins,
+                loss_cfg.volume_std_ceiling_bins,
+                loss_cfg.volume_std_weight,
+            )?;
+            (loss + spread)?
+        }
+        _ => loss,
+    };
+    Ok((loss, stats))
+}
+
+/// The loss of the network's poses against given motions of (t-1 -> t) and (t -> t+1): the true
+/// ones (supervised baseline) or a teacher's (distilled). L1 on each component; CP-Net's heads
+/// add a cross-entropy over their bins.
+fn label_loss(
+    net: &CpNet,
+    out: &PoseOutput,
+    prev: &[[f32; 3]],
+    next: &[[f32; 3]],
+    dev: &Device,
+) -> Result<Tensor> {
+    let rows = [prev, next].concat();
+    let truth = MotionBatch::from_rows(&rows, out.motion.dx.dtype(), dev)?;
+    let l1 = |p: &Tensor, t: &Tensor| (p - t)?.abs()?.mean_all();
+    let m = &out.motion;
+    let l1_sum = ((l1(&m.dx, &truth.dx)? + l1(&m.dz, &truth.dz)?)? + l1(&m.dyaw, &truth.dyaw)?)?;
+    // CP-Net's heads are trained as classifiers over their bins: cross-entropy against a
+    // two-hot target (the value split between its two neighbouring bins), plus the L1 of the
+    // expectation. L1 alone collapses: it first pulls every expectation to the median motion,
+    // the softmax saturates on one bin there, and its gradient p_i (v_i - E) vanishes before
+    // the heads learn to tell the actions apart.
+    let Some(logits) = &out.logits else {
+        return Ok(l1_sum);
+    };
+    let bins = &net.cfg.bins;
+    let mut ce = l1_sum;
+    for (comp, (bin, lg)) in [&bins.lateral, &bins.forward, &bins.yaw]
+        .into_iter()
+        .zip(logits)
+        .enumerate()
+    {
+        let target = two_hot(bin, rows.iter().map(|r| r[comp]), lg.dtype(), dev)?;
+        let shifted = lg.broadcast_sub(&lg.max_keepdim(1)?.detach())?;
+        let log_p = shifted.broadcast_sub(&shifted.exp()?.sum_keepdim(1)?.log()?)?;
+        let term = (target * log_p)?.sum(1)?.mean_all()?.neg()?;
+        ce = (ce + term)?;
+    }
+    Ok(ce)
+}
+
+/// A batch's teacher motions of (t-1 -> t) and (t -> t+1), from a table per frame.
+fn teacher_rows(t: &TeacherMotions, triples: &[usize]) -> Result<TrueMotions> {
+    let get = |f: usize| {
+        t.get(f)
+            .copied()
+            .flatten()
+            .ok_or_else(|| anyhow::anyhow!("no teacher motion into frame {f}"))
+    };
+    Ok((
+        triples.iter().map(|&m| get(m)).collect::<Result<_>>()?,
+        triples.iter().map(|&m| get(m + 1)).collect::<Result<_>>()?,
+    ))
 }
 
 /// The rays of each level of the loss pyramid (see `loss::cue_pyramid`).
@@ -298,7 +341,8 @@ pub struct RunSummary {
     pub out: PathBuf,
 }
 
-const CSV_HEADER: &str = "step,epoch,loss,valid_fraction,automasked_fraction,lr,samples_per_s";
+const CSV_HEADER: &str =
+    "step,epoch,loss,valid_fraction,automasked_fraction,lr,samples_per_s,distill_loss";
 
 /// The triples of `epoch` in their shuffled order (deterministic from the seed).
 fn epoch_order(n: usize, cfg: &VoConfig, epoch: usize) -> Vec<usize> {
@@ -366,8 +410,30 @@ pub fn run(cfg: &VoConfig, opts: &RunOptions) -> Result<RunSummary> {
             t0.elapsed().as_secs_f64(),
             match cfg.train.supervision {
                 Supervision::Photometric => "photometric (no pose labels)",
+                Supervision::Distilled => "distilled from a refinement teacher (no pose labels)",
                 Supervision::SupervisedBaseline => "SUPERVISED BASELINE (true poses)",
             }
+        );
+    }
+    let teacher = match (cfg.train.supervision, &cfg.train.teacher) {
+        (Supervision::Distilled, Some(path)) => Some(load_teacher(path, data.frames.len())?),
+        (Supervision::Distilled, None) => bail!(
+            "supervision = \"distilled\" needs train.teacher (a file written by `uvonav vo-teacher`)"
+        ),
+        (_, Some(_)) => bail!("train.teacher is read only with supervision = \"distilled\""),
+        (_, None) => None,
+    };
+    if let Some(t) = &teacher {
+        let missing = data
+            .triples
+            .iter()
+            .filter(|&&m| t[m].is_none() || t[m + 1].is_none())
+            .count();
+        anyhow::ensure!(
+            missing == 0,
+            "{}: {missing} of {} triples lack teacher motions (finish `uvonav vo-teacher` on this dataset)",
+            cfg.train.teacher.as_ref().unwrap().display(),
+            data.triples.len()
         );
     }
     let meta = super::eval::WeightsMeta {
@@ -459,7 +525,11 @@ pub fn run(cfg: &VoConfig, opts: &RunOptions) -> Result<RunSummary> {
                 .iter()
                 .map(|&i| data.triples[i])
                 .collect();
-            let batch = make_batch(&data, &triples, cfg.model.input, cfg.loss.edge_sigma, &dev)?;
+            let mut batch =
+                make_batch(&data, &triples, cfg.model.input, cfg.loss.edge_sigma, &dev)?;
+            if let Some(t) = &teacher {
+                batch.teacher_motions = Some(teacher_rows(t, &triples)?);
+            }
             let noise = tie_noise(
                 cfg.train.seed,
                 state.global_step,
@@ -496,14 +566,15 @@ pub fn run(cfg: &VoConfig, opts: &RunOptions) -> Result<RunSummary> {
                 window = (Instant::now(), 0);
             }
             let line = format!(
-                "{},{},{:.6},{:.4},{:.4},{:e},{:.2}",
+                "{},{},{:.6},{:.4},{:.4},{:e},{:.2},{:.6}",
                 state.global_step,
                 state.epoch,
                 stats.loss,
                 stats.valid_fraction,
                 stats.automasked_fraction,
                 lr,
-                rate
+                rate,
+                stats.distill_loss
             );
             writeln!(csv, "{line}")?;
             rows.push(CsvRow {

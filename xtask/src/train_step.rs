@@ -43,6 +43,7 @@ fn synthetic_batch(b: usize, res: usize, dev: &Device) -> Result<Batch> {
         next,
         input,
         true_motions: None,
+        teacher_motions: None,
     })
 }
 
