@@ -44,30 +44,31 @@ fn pairs(g: &Geom) -> Vec<Pair> {
 /// a 64x64 step.
 fn reverse_axes<T: Elem>(a: &[T], d0: usize, d1: usize, d2: usize) -> Vec<T> {
     const BLOCK: usize = 16;
-    let mut t = vec![T::ZERO; a.len()];
-    if t.is_empty() {
-        return t;
+    if a.is_empty() {
+        return Vec::new();
     }
     let per_task = d2.div_ceil(super::im2col::threads());
-    t.par_chunks_mut(per_task * d1 * d0)
-        .enumerate()
-        .for_each(|(task, out)| {
-            let k0 = task * per_task;
-            let ks = out.len() / (d1 * d0);
-            for i0 in (0..d0).step_by(BLOCK) {
-                for j0 in (0..d1).step_by(BLOCK) {
-                    for i in i0..(i0 + BLOCK).min(d0) {
-                        for j in j0..(j0 + BLOCK).min(d1) {
-                            let src = &a[(i * d1 + j) * d2 + k0..][..ks];
-                            for (dk, &v) in src.iter().enumerate() {
-                                out[(dk * d1 + j) * d0 + i] = v;
+    // A permutation: every output element is written once.
+    super::im2col::written(a.len(), |t| {
+        t.par_chunks_mut(per_task * d1 * d0)
+            .enumerate()
+            .for_each(|(task, out)| {
+                let k0 = task * per_task;
+                let ks = out.len() / (d1 * d0);
+                for i0 in (0..d0).step_by(BLOCK) {
+                    for j0 in (0..d1).step_by(BLOCK) {
+                        for i in i0..(i0 + BLOCK).min(d0) {
+                            for j in j0..(j0 + BLOCK).min(d1) {
+                                let src = &a[(i * d1 + j) * d2 + k0..][..ks];
+                                for (dk, &v) in src.iter().enumerate() {
+                                    out[(dk * d1 + j) * d0 + i].write(v);
+                                }
                             }
                         }
                     }
                 }
-            }
-        });
-    t
+            });
+    })
 }
 
 /// One product's operands: (lhs, its (row, column) strides), (rhs, its strides).

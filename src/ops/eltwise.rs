@@ -191,16 +191,17 @@ pub(super) fn fast_ok(ts: &[&Tensor]) -> bool {
 
 /// out[i] = f(a[i], b[i]) over equal-length slices, in parallel chunks.
 fn zip_map<T: Real>(a: &[T], b: &[T], f: impl Fn(T, T) -> T + Sync) -> Vec<T> {
-    let mut out = vec![T::ZERO; a.len()];
-    out.par_chunks_mut(GRAIN)
-        .zip(a.par_chunks(GRAIN))
-        .zip(b.par_chunks(GRAIN))
-        .for_each(|((o, a), b)| {
-            for ((o, &a), &b) in o.iter_mut().zip(a).zip(b) {
-                *o = f(a, b);
-            }
-        });
-    out
+    assert_eq!(a.len(), b.len());
+    super::im2col::written(a.len(), |out| {
+        out.par_chunks_mut(GRAIN)
+            .zip(a.par_chunks(GRAIN))
+            .zip(b.par_chunks(GRAIN))
+            .for_each(|((o, a), b)| {
+                for ((o, &a), &b) in o.iter_mut().zip(a).zip(b) {
+                    o.write(f(a, b));
+                }
+            });
+    })
 }
 
 /// relu(a + b) for two tensors of one shape; backward passes the gradient where the output > 0.

@@ -95,30 +95,31 @@ fn stats<T: Real>(xb: &[T], eps: f64) -> (f64, f64) {
 /// y = (x - mean) * (rstd * gamma_c) + beta_c, then relu if asked.
 fn forward<T: Real>(g: &GnGeom, x: &[T], gamma: &[T], beta: &[T]) -> Vec<T> {
     let (cpg, hw, block) = (g.cpg(), g.hw, g.block());
-    let mut y = vec![T::ZERO; x.len()];
-    y.par_chunks_mut(block)
-        .zip(x.par_chunks(block))
-        .enumerate()
-        .with_min_len(min_blocks(block))
-        .for_each(|(b, (yb, xb))| {
-            let (mean, rstd) = stats(xb, g.eps);
-            let m = T::from_f64(mean);
-            let c0 = (b % g.groups) * cpg;
-            for (ci, (yc, xc)) in yb.chunks_exact_mut(hw).zip(xb.chunks_exact(hw)).enumerate() {
-                let s = T::from_f64(rstd * gamma[c0 + ci].to_f64());
-                let t = beta[c0 + ci];
-                if g.relu {
-                    for (o, &v) in yc.iter_mut().zip(xc) {
-                        *o = relu((v - m) * s + t);
-                    }
-                } else {
-                    for (o, &v) in yc.iter_mut().zip(xc) {
-                        *o = (v - m) * s + t;
+    // Every element of every block is written (blocks tile x exactly).
+    super::im2col::written(x.len(), |y| {
+        y.par_chunks_mut(block)
+            .zip(x.par_chunks(block))
+            .enumerate()
+            .with_min_len(min_blocks(block))
+            .for_each(|(b, (yb, xb))| {
+                let (mean, rstd) = stats(xb, g.eps);
+                let m = T::from_f64(mean);
+                let c0 = (b % g.groups) * cpg;
+                for (ci, (yc, xc)) in yb.chunks_exact_mut(hw).zip(xb.chunks_exact(hw)).enumerate() {
+                    let s = T::from_f64(rstd * gamma[c0 + ci].to_f64());
+                    let t = beta[c0 + ci];
+                    if g.relu {
+                        for (o, &v) in yc.iter_mut().zip(xc) {
+                            o.write(relu((v - m) * s + t));
+                        }
+                    } else {
+                        for (o, &v) in yc.iter_mut().zip(xc) {
+                            o.write((v - m) * s + t);
+                        }
                     }
                 }
-            }
-        });
-    y
+            });
+    })
 }
 
 /// Per channel of a block: (sum dy', sum dy' * (x - mean)) in f64, where dy' is dy masked by

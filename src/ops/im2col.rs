@@ -2,6 +2,7 @@
 //! a strided `gemm` call, shared by the forward pass and both gradients.
 
 use gemm::Parallelism;
+use std::mem::MaybeUninit;
 /// The sizes of one convolution; everything the kernels need besides the data.
 #[derive(Clone, Copy, Debug)]
 pub(crate) struct Geom {
@@ -79,14 +80,38 @@ pub(crate) trait Elem:
 {
     const ZERO: Self;
     const ONE: Self;
+    /// What [`written`] fills its memory with first in debug builds (the tests): NaN.
+    const POISON: Self;
 }
 impl Elem for f32 {
     const ZERO: f32 = 0.0;
     const ONE: f32 = 1.0;
+    const POISON: f32 = f32::NAN;
 }
 impl Elem for f64 {
     const ZERO: f64 = 0.0;
     const ONE: f64 = 1.0;
+    const POISON: f64 = f64::NAN;
+}
+
+/// A vector of `n` elements that `fill` writes, every one of them, into uninitialised memory:
+/// for outputs a kernel overwrites in full, which `vec![ZERO; n]` would first zero-fill in a pass
+/// of its own (memset was about 7% of a 64x64 training step). In debug builds, as the tests run,
+/// the memory is NaN-filled first, so an element that `fill` misses reads NaN there and fails the
+/// comparisons against plain candle instead of reading stale memory.
+pub(crate) fn written<T: Elem>(n: usize, fill: impl FnOnce(&mut [MaybeUninit<T>])) -> Vec<T> {
+    let mut v: Vec<T> = Vec::with_capacity(n);
+    let spare = &mut v.spare_capacity_mut()[..n];
+    if cfg!(debug_assertions) {
+        for e in spare.iter_mut() {
+            e.write(T::POISON);
+        }
+    }
+    fill(spare);
+    // SAFETY: `fill` initialised all `n` elements (the contract above; every caller writes each
+    // output element once: a permutation or an elementwise map).
+    unsafe { v.set_len(n) };
+    v
 }
 
 /// Threads to use: the rayon pool candle also uses for its matmuls.
