@@ -10,6 +10,7 @@ use candle_core::{CpuStorage, CustomOp2, Layout, Result, Shape, Tensor};
 use gemm::Parallelism;
 use rayon::prelude::*;
 use std::cell::Cell;
+use std::mem::MaybeUninit;
 
 /// How the fast convolution lays out its matrix products.
 #[derive(Clone, Copy, Debug, PartialEq, Eq)]
@@ -111,18 +112,19 @@ fn rows_by_channel<T: Elem>(g: &Geom, dy: &[T]) -> Vec<T> {
 fn forward_batched<T: Elem>(g: &Geom, x: &[T], w: &[T]) -> Vec<T> {
     let (k, p, ld) = (g.k(), g.p(), g.n * g.p());
     let col = im2col_batch(g, x);
-    let mut yt = vec![T::ZERO; g.o * ld];
-    matmul(
-        (g.o, ld, k),
-        &mut yt,
-        (ld, 1),
-        false,
-        w,
-        (k, 1),
-        &col,
-        (ld, 1),
-        all_threads(),
-    );
+    let yt = im2col::written(g.o * ld, |yt| {
+        matmul(
+            (g.o, ld, k),
+            yt,
+            (ld, 1),
+            false,
+            w,
+            (k, 1),
+            &col,
+            (ld, 1),
+            all_threads(),
+        )
+    });
     let mut y = vec![T::ZERO; g.n * g.o * p];
     y.par_chunks_mut(g.o * p)
         .enumerate()
@@ -137,18 +139,19 @@ fn forward_batched<T: Elem>(g: &Geom, x: &[T], w: &[T]) -> Vec<T> {
 fn grad_input_batched<T: Elem>(g: &Geom, dy: &[T], w: &[T]) -> Vec<T> {
     let (k, p, ld, hw, taps) = (g.k(), g.p(), g.n * g.p(), g.h * g.w, g.kh * g.kw);
     let dyt = rows_by_channel(g, dy);
-    let mut dcol = vec![T::ZERO; k * ld];
-    matmul(
-        (k, ld, g.o),
-        &mut dcol,
-        (ld, 1),
-        false,
-        w,
-        (1, k),
-        &dyt,
-        (ld, 1),
-        all_threads(),
-    );
+    let dcol = im2col::written(k * ld, |dcol| {
+        matmul(
+            (k, ld, g.o),
+            dcol,
+            (ld, 1),
+            false,
+            w,
+            (1, k),
+            &dyt,
+            (ld, 1),
+            all_threads(),
+        )
+    });
     let g1 = Geom { c: 1, ..*g };
     let mut dx = vec![T::ZERO; g.n * g.c * hw];
     dx.par_chunks_mut(hw).enumerate().for_each(|(ic, plane)| {
@@ -165,7 +168,7 @@ fn grad_weight_batched<T: Elem>(g: &Geom, x: &[T], dy: &[T]) -> Vec<T> {
     let mut dw = vec![T::ZERO; g.o * k];
     matmul(
         (g.o, k, ld),
-        &mut dw,
+        &mut dw[..],
         (k, 1),
         false,
         &dyt,
@@ -233,12 +236,12 @@ pub(crate) fn forward<T: Elem>(g: &Geom, x: &[T], w: &[T]) -> Vec<T> {
         _ => {}
     }
     let (k, p, img_len) = (g.k(), g.p(), g.c * g.h * g.w);
-    let mut y = vec![T::ZERO; g.n * g.o * p];
     let batched = split_over_batch(g.n);
     // Read here, on the caller's thread (the override is thread-local), not in the workers.
     let rows = band_rows(g);
     // One scratch per worker, reused across its images (im2col writes every entry it reads).
-    let one = |sc: &mut Scratch<T>, (img, y_img): (usize, &mut [T])| {
+    // The bands of output rows tile each image's output, so y is written in full.
+    let one = |sc: &mut Scratch<T>, (img, y_img): (usize, &mut [MaybeUninit<T>])| {
         for_each_band(
             g,
             rows,
@@ -260,17 +263,18 @@ pub(crate) fn forward<T: Elem>(g: &Geom, x: &[T], w: &[T]) -> Vec<T> {
             },
         );
     };
-    if batched {
-        y.par_chunks_mut(g.o * p)
-            .enumerate()
-            .for_each_init(|| scratch(g, rows), one);
-    } else {
-        let mut sc = scratch(g, rows);
-        y.chunks_mut(g.o * p)
-            .enumerate()
-            .for_each(|item| one(&mut sc, item));
-    }
-    y
+    im2col::written(g.n * g.o * p, |y| {
+        if batched {
+            y.par_chunks_mut(g.o * p)
+                .enumerate()
+                .for_each_init(|| scratch(g, rows), one);
+        } else {
+            let mut sc = scratch(g, rows);
+            y.chunks_mut(g.o * p)
+                .enumerate()
+                .for_each(|item| one(&mut sc, item));
+        }
+    })
 }
 
 /// For a stride-1 convolution with a square kernel, its input gradient as a forward convolution:
@@ -319,7 +323,7 @@ pub(crate) fn grad_input<T: Elem>(g: &Geom, dy: &[T], w: &[T]) -> Vec<T> {
         // W is [o][k] row-major, so W^T is the same buffer with row stride 1, column stride k.
         matmul(
             (k, p, g.o),
-            dcol,
+            &mut dcol[..],
             (p, 1),
             false,
             w,
@@ -373,7 +377,7 @@ pub(crate) fn grad_weight<T: Elem>(g: &Geom, x: &[T], dy: &[T]) -> Vec<T> {
                     // The band's transpose is the band read with row stride 1 and column stride tp.
                     matmul(
                         (g.o, k, tp),
-                        &mut dw,
+                        &mut dw[..],
                         (k, 1),
                         !first,
                         &dy_img[oy0 * g.ow..],

@@ -119,12 +119,40 @@ pub(super) fn threads() -> usize {
     rayon::current_num_threads().max(1)
 }
 
+/// A product's destination: initialised elements, or uninitialised ones (see [`written`]) that
+/// the product overwrites without reading (gemm reads dst only when accumulating).
+pub(super) trait Dst<T> {
+    fn len(&self) -> usize;
+    fn ptr(&mut self) -> *mut T;
+    /// Whether the elements may be read (false: uninitialised, no accumulation into them).
+    const INIT: bool;
+}
+impl<T> Dst<T> for [T] {
+    fn len(&self) -> usize {
+        <[T]>::len(self)
+    }
+    fn ptr(&mut self) -> *mut T {
+        self.as_mut_ptr()
+    }
+    const INIT: bool = true;
+}
+impl<T> Dst<T> for [MaybeUninit<T>] {
+    fn len(&self) -> usize {
+        <[MaybeUninit<T>]>::len(self)
+    }
+    fn ptr(&mut self) -> *mut T {
+        self.as_mut_ptr().cast()
+    }
+    const INIT: bool = false;
+}
+
 /// dst[m x n] (+)= lhs[m x k] * rhs[k x n], each given as (slice, row stride, column stride) so a
-/// transposed operand costs nothing. `accumulate` adds to dst instead of overwriting it.
+/// transposed operand costs nothing. `accumulate` adds to dst instead of overwriting it (dst
+/// must then be initialised).
 #[allow(clippy::too_many_arguments)]
-pub(super) fn matmul<T: Elem>(
+pub(super) fn matmul<T: Elem, D: Dst<T> + ?Sized>(
     (m, n, k): (usize, usize, usize),
-    dst: &mut [T],
+    dst: &mut D,
     (dst_rs, dst_cs): (usize, usize),
     accumulate: bool,
     lhs: &[T],
@@ -142,16 +170,21 @@ pub(super) fn matmul<T: Elem>(
             (r - 1) * rs + (c - 1) * cs + 1
         }
     };
+    assert!(
+        D::INIT || !accumulate,
+        "accumulating into uninitialised memory"
+    );
     assert!(dst.len() >= last(m, n, dst_rs, dst_cs));
     assert!(lhs.len() >= last(m, k, lhs_rs, lhs_cs));
     assert!(rhs.len() >= last(k, n, rhs_rs, rhs_cs));
-    // SAFETY: bounds checked above; dst does not alias lhs or rhs (distinct borrows).
+    // SAFETY: bounds checked above; dst does not alias lhs or rhs (distinct borrows); without
+    // `accumulate` gemm writes every dst element of the product before it reads any.
     unsafe {
         gemm::gemm(
             m,
             n,
             k,
-            dst.as_mut_ptr(),
+            dst.ptr(),
             dst_cs as isize,
             dst_rs as isize,
             accumulate,

@@ -357,7 +357,7 @@ impl Kernel<3> for SequenceGrad {
             // d h_prev = d gates W_hh (one thread, as the forward's product).
             matmul(
                 (b, h, 4 * h),
-                &mut dh_next,
+                &mut dh_next[..],
                 (h, 1),
                 false,
                 dg,
