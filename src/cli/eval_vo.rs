@@ -33,6 +33,10 @@ pub struct Args {
     refine: usize,
     #[arg(long, default_value_t = 64)]
     batch: usize,
+    /// CP-Net: how the LM volumes become a pose (`mean`, the paper's, or `median`); default the
+    /// weights' config (`model.decode`).
+    #[arg(long, value_parser = ["mean", "median"])]
+    decode: Option<String>,
     #[arg(long)]
     quiet: bool,
 }
@@ -48,7 +52,13 @@ pub fn run(a: Args) -> Result<()> {
         "VO weights {} not found (train them with `uvonav train-vo`, or pass --weights)",
         a.weights.display()
     );
-    let cfg = VoConfig::load(&dir.join("config.toml"))?;
+    let mut cfg = VoConfig::load(&dir.join("config.toml"))?;
+    if let Some(d) = &a.decode {
+        cfg.model.decode = match d.as_str() {
+            "median" => crate::vo::net::Decode::Median,
+            _ => crate::vo::net::Decode::Mean,
+        };
+    }
     let meta = WeightsMeta::load(&dir.join("meta.json"))?;
     let ds = match a.dataset {
         Some(d) => d,
@@ -124,11 +134,19 @@ pub fn run(a: Args) -> Result<()> {
             (crate::vo::net::HeadKind::CpNet, _) => "CP-Net",
             (crate::vo::net::HeadKind::Regression, _) => "regression-head net (baseline)",
         },
-        if a.refine > 0 {
-            format!("+ {} test-time refinement iterations (no labels)", a.refine)
+        if cfg.model.decode == crate::vo::net::Decode::Median
+            && cfg.model.head == crate::vo::net::HeadKind::CpNet
+        {
+            "(volumes' medians) "
         } else {
-            "alone (no refinement)".into()
-        },
+            ""
+        }
+        .to_string()
+            + &if a.refine > 0 {
+                format!("+ {} test-time refinement iterations (no labels)", a.refine)
+            } else {
+                "alone (no refinement)".into()
+            },
         report.steps,
         data.manifest.config.split
     );

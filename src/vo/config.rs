@@ -162,8 +162,19 @@ mod tests {
         );
         paths.extend(table);
         let baselines = listing("baselines");
-        assert_eq!(baselines.len(), 2, "the CPU profile's two baselines");
+        assert_eq!(
+            baselines.len(),
+            3,
+            "the CPU profile's two baselines and the distilled profile's regression head"
+        );
         paths.extend(baselines);
+        // The second pass: distilled from the teacher file, the CPU profile's schedule.
+        let distilled = VoConfig::load(&root.join("cpu-distilled.toml")).unwrap();
+        let cpu = VoConfig::load(&root.join("cpu.toml")).unwrap();
+        assert_eq!(distilled.train.supervision, Supervision::Distilled);
+        assert!(distilled.train.teacher.is_some() && distilled.loss.distill > 0.0);
+        assert_eq!(distilled.train.epochs, cpu.train.epochs);
+        paths.push(root.join("cpu-distilled.toml"));
         // Second seeds: the same schedules as cpu.toml and the regression baseline, seed 1.
         let seeds = listing("seeds");
         assert_eq!(seeds.len(), 2, "a second seed of each CPU-profile head");
@@ -176,7 +187,6 @@ mod tests {
         paths.extend(seeds);
         // The CPU profile has the floor under the LM volumes' spread; the ablations are the same
         // schedule without it (seeds 0 and 1).
-        let cpu = VoConfig::load(&root.join("cpu.toml")).unwrap();
         assert!(cpu.loss.volume_std_weight > 0.0 && cpu.loss.volume_std_floor_bins > 0.0);
         let ablations = listing("ablations");
         assert_eq!(
@@ -195,7 +205,14 @@ mod tests {
         assert!(!experiments.is_empty());
         for p in &experiments {
             let c = VoConfig::load(p).unwrap();
-            assert_eq!(c.train.epochs, cpu.train.epochs, "{}", p.display());
+            // `-half`: half the schedule, said in the file's header.
+            let half = p.to_string_lossy().ends_with("-half.toml");
+            let epochs = if half {
+                cpu.train.epochs / 2
+            } else {
+                cpu.train.epochs
+            };
+            assert_eq!(c.train.epochs, epochs, "{}", p.display());
             assert_ne!(
                 c.out,
                 cpu.out,

@@ -170,7 +170,7 @@ pub fn predict_pairs(
         };
         let x = Tensor::from_vec(v, (chunk.len(), 2 * input.channels(), h, w), &dev)?;
         let o = net.forward(&x)?;
-        out.extend(o.motion.to_rows()?);
+        out.extend(o.decoded(&net.cfg.bins, net.cfg.decode)?);
         if let Some(s) = o.volume_std(&net.cfg.bins)? {
             spread.get_or_insert_with(Vec::new).extend(s);
         }

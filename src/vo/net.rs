@@ -90,6 +90,8 @@ pub struct NetConfig {
     /// Channels of the three conv layers after the encoder.
     pub head_channels: usize,
     pub bins: BinSet,
+    /// CP-Net at inference only: the volumes' mean (the paper's) or median.
+    pub decode: Decode,
 }
 
 impl Default for NetConfig {
@@ -100,6 +102,7 @@ impl Default for NetConfig {
             width: 64,
             head_channels: 256,
             bins: BinSet::default(),
+            decode: Decode::Mean,
         }
     }
 }
@@ -352,7 +355,60 @@ impl CpNet {
     }
 }
 
+/// How CP-Net's LM volumes become a pose at inference (training always uses the expectation).
+#[derive(Clone, Copy, Debug, PartialEq, Eq, Serialize, Deserialize, Default)]
+pub enum Decode {
+    /// The expectation over the bins (the paper's eqs. 6-7).
+    #[default]
+    #[serde(rename = "mean")]
+    Mean,
+    /// The median of each volume, interpolated inside the bin where the cumulative probability
+    /// crosses 1/2: the point that minimises the expected absolute error under the volume.
+    #[serde(rename = "median")]
+    Median,
+}
+
+/// The median of the distribution softmax(logits) over the bin `values` (ascending): the bins
+/// are read as cells of width `step` centred on the values, with uniform mass inside each.
+pub fn volume_median(logits: &[f32], values: &[f32], step: f32) -> f32 {
+    assert_eq!(logits.len(), values.len());
+    let m = logits.iter().copied().fold(f32::NEG_INFINITY, f32::max);
+    let e: Vec<f64> = logits.iter().map(|&l| ((l - m) as f64).exp()).collect();
+    let total: f64 = e.iter().sum();
+    let mut cum = 0.0f64;
+    for (k, &p) in e.iter().enumerate() {
+        let p = p / total;
+        if cum + p >= 0.5 {
+            let f = if p > 0.0 { (0.5 - cum) / p } else { 0.5 };
+            return values[k] - 0.5 * step + (f as f32) * step;
+        }
+        cum += p;
+    }
+    *values.last().unwrap()
+}
+
 impl PoseOutput {
+    /// Per row (lateral, forward, yaw) decoded as `decode` says; the regression head's output
+    /// (and `Decode::Mean`) is the motion itself.
+    pub fn decoded(&self, bins: &BinSet, decode: Decode) -> Result<Vec<[f32; 3]>> {
+        let (Decode::Median, Some(logits)) = (decode, &self.logits) else {
+            return self.motion.to_rows();
+        };
+        let mut rows = self.motion.to_rows()?;
+        for (comp, (lg, b)) in logits
+            .iter()
+            .zip([&bins.lateral, &bins.forward, &bins.yaw])
+            .enumerate()
+        {
+            let lg = lg.to_dtype(DType::F32)?.to_vec2::<f32>()?;
+            let values = b.values();
+            for (row, l) in rows.iter_mut().zip(&lg) {
+                row[comp] = volume_median(l, &values, b.step());
+            }
+        }
+        Ok(rows)
+    }
+
     /// The standard deviation of each LM probability volume, per row: (lateral m, forward m,
     /// yaw rad). None for the regression head. A volume settled on a few bins moves its
     /// expectation slowly (d E / d logit_k = p_k (v_k - E)), so this says how freely it can learn.
@@ -398,6 +454,23 @@ mod tests {
     use super::*;
     use candle_core::{DType, Device};
     use candle_nn::VarMap;
+
+    #[test]
+    fn volume_median_of_peaked_uniform_and_two_bin_volumes() {
+        let values: Vec<f32> = (0..11).map(|k| -0.5 + 0.1 * k as f32).collect();
+        // Nearly one-hot on bin 7: the bin's centre.
+        let mut peaked = vec![-60.0f32; 11];
+        peaked[7] = 60.0;
+        assert!((volume_median(&peaked, &values, 0.1) - values[7]).abs() < 1e-6);
+        // Uniform: the middle of the range.
+        assert!(volume_median(&[0.0; 11], &values, 0.1).abs() < 1e-6);
+        // Equal mass on bins 2 and 3: the border between their cells.
+        let mut two = vec![-60.0f32; 11];
+        two[2] = 0.0;
+        two[3] = 0.0;
+        let m = volume_median(&two, &values, 0.1);
+        assert!((m - 0.5 * (values[2] + values[3])).abs() < 1e-6, "{m}");
+    }
 
     #[test]
     fn lm_expectation_is_exact_for_one_hot_logits() {

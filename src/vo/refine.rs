@@ -285,16 +285,16 @@ pub fn refine_pose(
     let mut lambda = 1e-3f64;
     let mut cost_m = vec![f64::NAN; w * h];
     for _ in 0..cfg.iters {
-        // Normal equations from central-difference Jacobians of the residuals.
+        // Normal equations from the residuals' analytic Jacobians.
         let mut jtj = [[0f64; 3]; 3];
         let mut jtr = [0f64; 3];
         // Each pixel's robust cost at m (NaN where invalid), for judging the candidate steps.
         cost_m.fill(f64::NAN);
-        for k in 0..w * h {
+        for (k, cost) in cost_m.iter_mut().enumerate() {
             let Some((r0, jac)) = pair.residual_jacobian(k, m, cfg) else {
                 continue;
             };
-            cost_m[k] = r0.iter().map(|&v| Pair::huber_cost(v, cfg)).sum();
+            *cost = r0.iter().map(|&v| Pair::huber_cost(v, cfg)).sum();
             for c in 0..R {
                 let wgt = pair.huber_w(r0[c], cfg) as f64;
                 for p in 0..3 {
