@@ -61,16 +61,10 @@ struct Pair<'a> {
     intr: Intrinsics,
 }
 
-#[inline]
+/// The bilinear sample of `plane` at (u, v).
+#[inline(always)]
 fn sample(plane: &[f32], w: usize, h: usize, u: f32, v: f32) -> f32 {
-    let (u0, v0) = (u.floor(), v.floor());
-    let (fu, fv) = (u - u0, v - v0);
-    let (x0, y0) = (u0 as usize, v0 as usize);
-    let x1 = (x0 + 1).min(w - 1);
-    let y1 = (y0 + 1).min(h - 1);
-    let p = |x: usize, y: usize| plane[y * w + x];
-    (1.0 - fv) * ((1.0 - fu) * p(x0, y0) + fu * p(x1, y0))
-        + fv * ((1.0 - fu) * p(x0, y1) + fu * p(x1, y1))
+    sample_grad(plane, w, h, u, v).0
 }
 
 /// Where pixel `k` of `a` lands in `b` at pose `m`, with what the residual's derivative needs.
@@ -88,7 +82,7 @@ struct Landing {
 
 /// The bilinear sample of `plane` at (u, v) and its derivatives in u and v (those of the bilinear
 /// patch the point lies in).
-#[inline]
+#[inline(always)]
 fn sample_grad(plane: &[f32], w: usize, h: usize, u: f32, v: f32) -> (f32, f32, f32) {
     let (u0, v0) = (u.floor(), v.floor());
     let (fu, fv) = (u - u0, v - v0);
