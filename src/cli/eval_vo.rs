@@ -42,16 +42,7 @@ pub struct Args {
 }
 
 pub fn run(a: Args) -> Result<()> {
-    let dir = a
-        .weights
-        .parent()
-        .map(PathBuf::from)
-        .unwrap_or_else(|| PathBuf::from("."));
-    anyhow::ensure!(
-        a.weights.exists(),
-        "VO weights {} not found (train them with `uvonav train-vo`, or pass --weights)",
-        a.weights.display()
-    );
+    let dir = super::weights_folder(&a.weights)?;
     let mut cfg = VoConfig::load(&dir.join("config.toml"))?;
     if let Some(d) = &a.decode {
         cfg.model.decode = match d.as_str() {

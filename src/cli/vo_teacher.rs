@@ -35,16 +35,7 @@ pub struct Args {
 }
 
 pub fn run(a: Args) -> Result<()> {
-    let dir = a
-        .weights
-        .parent()
-        .map(PathBuf::from)
-        .unwrap_or_else(|| PathBuf::from("."));
-    anyhow::ensure!(
-        a.weights.exists(),
-        "VO weights {} not found",
-        a.weights.display()
-    );
+    let dir = super::weights_folder(&a.weights)?;
     let cfg = VoConfig::load(&dir.join("config.toml"))?;
     if cfg.train.supervision != crate::vo::config::Supervision::Photometric {
         bail!(
