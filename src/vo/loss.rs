@@ -45,6 +45,11 @@ pub struct LossConfig {
     /// `supervision = "distilled"` only: the weight of the error against the teacher's motions
     /// (L1, plus the bins' cross-entropy for CP-Net) beside the reprojection loss.
     pub distill: f64,
+    /// The weight of the L1 term (metres, radians) inside that label loss, against CP-Net's
+    /// cross-entropy over its bins (nats); the supervised baseline's loss uses it too. At 1 the
+    /// cross-entropy (about 8 nats over the three heads) outweighs the L1 (about 0.1) some 80x,
+    /// so the expectation is trained at the bins' posterior mean, not at the error's median.
+    pub label_l1: f64,
 }
 
 impl Default for LossConfig {
@@ -64,6 +69,7 @@ impl Default for LossConfig {
             volume_std_ceiling_bins: 0.0,
             volume_std_weight: 0.0,
             distill: 1.0,
+            label_l1: 1.0,
         }
     }
 }

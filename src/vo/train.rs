@@ -126,7 +126,7 @@ pub fn step_loss(
                 bail!("a distilled run needs teacher motions for every batch (train.teacher)");
             };
             let (photo, mut stats) = photometric_loss(net, &out, batch, rays, loss_cfg, tie_noise)?;
-            let labels = label_loss(net, &out, a, c, batch.mid.device())?;
+            let labels = label_loss(net, &out, a, c, loss_cfg.label_l1, batch.mid.device())?;
             stats.distill_loss = labels.to_dtype(DType::F32)?.to_scalar::<f32>()?;
             Ok(((photo + (labels * loss_cfg.distill)?)?, stats))
         }
@@ -134,7 +134,7 @@ pub fn step_loss(
             let Some((a, c)) = &batch.true_motions else {
                 bail!("the supervised baseline needs the dataset's pose files");
             };
-            let loss = label_loss(net, &out, a, c, batch.mid.device())?;
+            let loss = label_loss(net, &out, a, c, loss_cfg.label_l1, batch.mid.device())?;
             let stats = StepStats {
                 loss: loss.to_dtype(DType::F32)?.to_scalar::<f32>()?,
                 valid_fraction: 1.0,
@@ -232,13 +232,15 @@ fn label_loss(
     out: &PoseOutput,
     prev: &[[f32; 3]],
     next: &[[f32; 3]],
+    l1_weight: f64,
     dev: &Device,
 ) -> Result<Tensor> {
     let rows = [prev, next].concat();
     let truth = MotionBatch::from_rows(&rows, out.motion.dx.dtype(), dev)?;
     let l1 = |p: &Tensor, t: &Tensor| (p - t)?.abs()?.mean_all();
     let m = &out.motion;
-    let l1_sum = ((l1(&m.dx, &truth.dx)? + l1(&m.dz, &truth.dz)?)? + l1(&m.dyaw, &truth.dyaw)?)?;
+    let l1_sum = (((l1(&m.dx, &truth.dx)? + l1(&m.dz, &truth.dz)?)? + l1(&m.dyaw, &truth.dyaw)?)?
+        * l1_weight)?;
     // CP-Net's heads are trained as classifiers over their bins: cross-entropy against a
     // two-hot target (the value split between its two neighbouring bins), plus the L1 of the
     // expectation. L1 alone collapses: it first pulls every expectation to the median motion,
