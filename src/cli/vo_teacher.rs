@@ -15,7 +15,7 @@ use std::path::PathBuf;
 #[derive(Parser)]
 pub struct Args {
     /// Unsupervised VO weights that seed the refinement; `config.toml` and `meta.json` beside them.
-    #[arg(long, default_value = "assets/vo/cpu/model.safetensors")]
+    #[arg(long, default_value = "assets/vo/cpu-photometric/model.safetensors")]
     weights: PathBuf,
     /// The training dataset to label (`uvonav gen-dataset`).
     #[arg(long)]

@@ -175,9 +175,14 @@ mod tests {
         assert!(distilled.train.teacher.is_some() && distilled.loss.distill > 0.0);
         assert_eq!(distilled.train.epochs, cpu.train.epochs);
         paths.push(root.join("cpu-distilled.toml"));
-        // Second seeds: the same schedules as cpu.toml and the regression baseline, seed 1.
+        // Second seeds: the same schedules as cpu.toml, cpu-distilled.toml and their regression
+        // baselines, seed 1.
         let seeds = listing("seeds");
-        assert_eq!(seeds.len(), 2, "a second seed of each CPU-profile head");
+        assert_eq!(
+            seeds.len(),
+            4,
+            "a second seed of each head of both CPU-profile passes"
+        );
         for p in &seeds {
             let c = VoConfig::load(p).unwrap();
             assert_eq!(c.train.seed, 1, "{}", p.display());
