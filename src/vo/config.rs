@@ -121,6 +121,15 @@ impl VoConfig {
             "train.checkpoint_every must be at least 1"
         );
         anyhow::ensure!(self.model.width >= 1, "model.width must be at least 1");
+        for (name, w) in [
+            ("loss.distill", self.loss.distill),
+            ("loss.label_l1", self.loss.label_l1),
+        ] {
+            anyhow::ensure!(
+                w >= 0.0 && w.is_finite(),
+                "{name} must be a finite weight >= 0 (got {w})"
+            );
+        }
         for (name, b) in [
             ("lateral", self.model.bins.lateral),
             ("forward", self.model.bins.forward),
@@ -258,5 +267,8 @@ mod tests {
         let e = VoConfig::from_toml("dataset = 'd'\nout = 'o'\n[model]\ninput = 'rgbx'\n", "t")
             .unwrap_err();
         assert!(format!("{e:#}").contains("rgbx"), "{e:#}");
+        let e = VoConfig::from_toml("dataset = 'd'\nout = 'o'\n[loss]\nlabel_l1 = -1.0\n", "t")
+            .unwrap_err();
+        assert!(format!("{e:#}").contains("label_l1"), "{e:#}");
     }
 }

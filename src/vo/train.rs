@@ -726,6 +726,51 @@ mod tests {
         assert!(format!("{e:#}").contains("another config"), "{e:#}");
     }
 
+    /// `label_l1` scales exactly the L1 of the expectation inside the label loss and leaves the
+    /// bins' cross-entropy alone: the loss is affine in the weight, with the plain L1 as slope.
+    #[test]
+    fn label_l1_weighs_only_the_expectations_l1() {
+        let dev = Device::Cpu;
+        let cfg = NetConfig {
+            width: 8,
+            head_channels: 16,
+            ..NetConfig::default()
+        };
+        let (_vm, net) = build_net(&cfg, &dev).unwrap();
+        let x = Tensor::rand(0f32, 1.0, (4, cfg.input.channels() * 2, 24, 40), &dev).unwrap();
+        let out = net.forward(&x).unwrap();
+        let prev = [[0.01f32, -0.24, 0.0], [0.0, 0.0, 0.2]];
+        let next = [[-0.02f32, 0.01, -0.21], [0.05, -0.3, 0.01]];
+        let at = |w: f64| {
+            label_loss(&net, &out, &prev, &next, w, &dev)
+                .unwrap()
+                .to_scalar::<f32>()
+                .unwrap() as f64
+        };
+        let (l0, l1, l3) = (at(0.0), at(1.0), at(3.0));
+        let rows = out.motion.to_rows().unwrap();
+        let truth = [prev, next].concat();
+        let mut plain = 0f64;
+        for c in 0..3 {
+            let mae: f64 = rows
+                .iter()
+                .zip(&truth)
+                .map(|(r, t)| (r[c] - t[c]).abs() as f64)
+                .sum::<f64>()
+                / rows.len() as f64;
+            plain += mae;
+        }
+        assert!(l0 > 1.0, "the cross-entropy alone: {l0}");
+        assert!(
+            ((l1 - l0) - plain).abs() < 1e-5,
+            "{l1} - {l0} against {plain}"
+        );
+        assert!(
+            ((l3 - l0) - 3.0 * plain).abs() < 1e-5,
+            "{l3} - {l0} against 3 x {plain}"
+        );
+    }
+
     /// A two-hot target sums to one and its expectation over the bin centres is the value
     /// itself inside the range (clamped to the end bins outside it).
     #[test]
