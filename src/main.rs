@@ -10,6 +10,7 @@ fn main() {
     }
     // Before any thread starts: candle reads this when its thread pool starts.
     uvonav::ops::tune_candle_threads();
+    uvonav::ops::tune_allocator();
     if let Err(e) = uvonav::cli::run() {
         eprintln!("error: {e:#}");
         std::process::exit(1);

@@ -1,11 +1,11 @@
 //! CPU fast path for 2-D convolution (NCHW input, OIHW weights): im2col + `gemm` matmul for the
 //! forward pass and for both gradients, wrapped as candle custom ops so autograd keeps working.
 
-use super::conv_pairs;
 use super::eltwise::{dispatch, Kernel, Real};
 use super::im2col::{
     self, col2im, col2im_ld, im2col_ld, inner_par, matmul, split_over_batch, threads, Elem, Geom,
 };
+use super::{conv_pairs, conv_taps};
 use candle_core::{CpuStorage, CustomOp2, Layout, Result, Shape, Tensor};
 use gemm::Parallelism;
 use rayon::prelude::*;
@@ -23,7 +23,11 @@ pub enum ConvStrategy {
     /// One product per (output pixel, input pixel) pair, the batch in the columns, taps that
     /// read only padding skipped (see `conv_pairs`): for tiny maps.
     Pairs,
-    /// Pairs for maps of at most `AUTO_PAIRS_MAX_PIXELS` output pixels (kernels over 1x1); per
+    /// One product per kernel tap over all the pixel pairs it links, the pairs gathered into its
+    /// columns (see `conv_taps`): for the tiniest maps.
+    Taps,
+    /// Taps for maps of at most `AUTO_TAPS_MAX_PIXELS` output pixels and pairs for maps of at
+    /// most `AUTO_PAIRS_MAX_PIXELS` (kernels over 1x1 only); per
     /// image for maps of at least `AUTO_MIN_PIXELS` when there are at least as many images as
     /// threads; batched otherwise (small maps, or a batch too small to spread).
     Auto,
@@ -44,6 +48,15 @@ pub const AUTO_MIN_PIXELS: usize = 16;
 /// pixels (8x8 maps) the results were mixed, so 8x8 stays unfolded.
 pub const AUTO_PAIRS_MAX_PIXELS: usize = 16;
 
+/// Output pixels per image up to which `Auto` goes by taps. Timed alone (f32, 32 images, the
+/// best of 40 calls, forward / input gradient / weight gradient, ms), pairs against taps:
+/// 2x2 maps of 256 channels 0.80 / 0.84 / 2.5 against 0.53-0.61 / 0.79-0.83 / 0.94-0.96, and
+/// the 4x4 -> 2x2 stride-2 one (128 -> 256) 0.55-0.65 / 0.47-0.59 / 0.57-0.62 against
+/// 0.36-0.49 / 0.44 / 0.56-0.66; but the 4x4 maps of 128 channels 0.77-0.83 / 0.87-0.91 /
+/// 0.86-0.89 against 0.94 / 0.89-0.93 / 1.30, where the taps' gathered copies (100 pairs' worth
+/// of columns instead of 16 pixels') cost more than the fewer products save.
+pub const AUTO_TAPS_MAX_PIXELS: usize = 4;
+
 thread_local! {
     static STRATEGY: Cell<ConvStrategy> = const { Cell::new(ConvStrategy::Auto) };
 }
@@ -57,6 +70,9 @@ pub fn set_conv_strategy(s: ConvStrategy) {
 /// The layout this convolution runs in under the current strategy (never `Auto`).
 fn layout(g: &Geom) -> ConvStrategy {
     match STRATEGY.with(|c| c.get()) {
+        ConvStrategy::Auto if g.p() <= AUTO_TAPS_MAX_PIXELS && g.kh * g.kw > 1 => {
+            ConvStrategy::Taps
+        }
         ConvStrategy::Auto if g.p() <= AUTO_PAIRS_MAX_PIXELS && g.kh * g.kw > 1 => {
             ConvStrategy::Pairs
         }
@@ -233,6 +249,7 @@ pub(crate) fn forward<T: Elem>(g: &Geom, x: &[T], w: &[T]) -> Vec<T> {
     match layout(g) {
         ConvStrategy::Batched => return forward_batched(g, x, w),
         ConvStrategy::Pairs => return conv_pairs::forward(g, x, w),
+        ConvStrategy::Taps => return conv_taps::forward(g, x, w),
         _ => {}
     }
     let (k, p, img_len) = (g.k(), g.p(), g.c * g.h * g.w);
@@ -310,6 +327,7 @@ pub(crate) fn grad_input<T: Elem>(g: &Geom, dy: &[T], w: &[T]) -> Vec<T> {
     match layout(g) {
         ConvStrategy::Batched => return grad_input_batched(g, dy, w),
         ConvStrategy::Pairs => return conv_pairs::grad_input(g, dy, w),
+        ConvStrategy::Taps => return conv_taps::grad_input(g, dy, w),
         _ => {}
     }
     if let Some((gt, wt)) = transposed_conv(g, w) {
@@ -354,6 +372,7 @@ pub(crate) fn grad_weight<T: Elem>(g: &Geom, x: &[T], dy: &[T]) -> Vec<T> {
     match layout(g) {
         ConvStrategy::Batched => return grad_weight_batched(g, x, dy),
         ConvStrategy::Pairs => return conv_pairs::grad_weight(g, x, dy),
+        ConvStrategy::Taps => return conv_taps::grad_weight(g, x, dy),
         _ => {}
     }
     let (k, p, img_len) = (g.k(), g.p(), g.c * g.h * g.w);

@@ -74,6 +74,7 @@ fn fast_forward_matches_plain_candle_on_odd_shapes() -> Result<()> {
         ConvStrategy::PerImage,
         ConvStrategy::Batched,
         ConvStrategy::Pairs,
+        ConvStrategy::Taps,
     ] {
         set_conv_strategy(strategy);
         for (dtype, tol) in [(DType::F32, 1e-4), (DType::F64, 1e-12)] {
@@ -99,6 +100,7 @@ fn fast_gradients_match_plain_candle_gradients() -> Result<()> {
         ConvStrategy::PerImage,
         ConvStrategy::Batched,
         ConvStrategy::Pairs,
+        ConvStrategy::Taps,
     ] {
         set_conv_strategy(strategy);
         for (dtype, tol) in [(DType::F32, 1e-4), (DType::F64, 1e-12)] {

@@ -1,20 +1,22 @@
-//! The fast convolution on tiny maps (ResNet18's last two stages: 4x4 and 2x2 maps at 64x64
-//! frames, 4x4 at 128x128), as one small product per (output pixel, input pixel) pair instead of
-//! an unfolding.
+//! The fast convolution on tiny maps (ResNet18's third stage: 4x4 maps at 64x64 frames, the
+//! last two at 128x128), as one small product per (output pixel, input pixel) pair instead of an
+//! unfolding. On the tiniest maps (2x2) `conv_taps` is faster (see `AUTO_TAPS_MAX_PIXELS`).
 //!
-//! On a 2x2 map a 3x3 kernel with padding 1 reads the padding in 5 of its 9 taps (on a 4x4 map
-//! in 11 of 36), so that much of im2col's multiplications are by zero. Here the batch rides in the products' columns: for
-//! each output pixel i and each input pixel j that a tap t links, y_i [o][n] += W_t [o][c] x_j
-//! [c][n], with x and y transposed once to pixel-major [pixel][channel][image] so every operand
-//! is a plain row-major matrix. The three passes spread over output pixels, input pixels and
-//! taps respectively, so threads write disjoint blocks and none synchronises inside `gemm`.
+//! On a 4x4 map a 3x3 kernel with padding 1 reads the padding in 11 of its 36 (pixel, tap)
+//! pairs, so that much of im2col's multiplications are by zero. Here the batch rides in the
+//! products' columns: for each output pixel i and each input pixel j that a tap t links, y_i
+//! [o][n] += W_t [o][c] x_j [c][n], with x and y transposed once to pixel-major [pixel][channel]
+//! [image] so every operand is a plain row-major matrix. The three passes spread over output
+//! pixels, input pixels and taps respectively, so threads write disjoint blocks and none
+//! synchronises inside `gemm`.
 
 use super::im2col::{matmul, Elem, Geom};
+use super::permute::reverse_axes;
 use gemm::Parallelism;
 use rayon::prelude::*;
 
 /// (output pixel, input pixel, tap) for every tap that reads inside the image.
-fn pairs(g: &Geom) -> Vec<Pair> {
+pub(super) fn pairs(g: &Geom) -> Vec<Pair> {
     let mut v = Vec::new();
     for oy in 0..g.oh {
         for ox in 0..g.ow {
@@ -31,44 +33,6 @@ fn pairs(g: &Geom) -> Vec<Pair> {
         }
     }
     v
-}
-
-/// a[d0][d1][d2] -> [d2][d1][d0]: images-major to pixel-major ([n][ch][pix] -> [pix][ch][n])
-/// and back, and with d1 = 1 a plain transpose.
-///
-/// The threads take runs of the last axis. Each walks blocks of `BLOCK` x `BLOCK` (first axis x
-/// middle axis): it reads each row of `a` in the block front to back and writes `BLOCK`-long runs
-/// of the output, so both sides stay in a few cache lines. Reading down the first axis instead
-/// (one element per row of `a`, rows d1 * d2 apart) hit the same L1 set for every row where that
-/// stride is a multiple of 4 KB, as the 256-channel 2x2 activations' is: this function was 10% of
-/// a 64x64 step.
-fn reverse_axes<T: Elem>(a: &[T], d0: usize, d1: usize, d2: usize) -> Vec<T> {
-    const BLOCK: usize = 16;
-    if a.is_empty() {
-        return Vec::new();
-    }
-    let per_task = d2.div_ceil(super::im2col::threads());
-    // A permutation: every output element is written once.
-    super::im2col::written(a.len(), |t| {
-        t.par_chunks_mut(per_task * d1 * d0)
-            .enumerate()
-            .for_each(|(task, out)| {
-                let k0 = task * per_task;
-                let ks = out.len() / (d1 * d0);
-                for i0 in (0..d0).step_by(BLOCK) {
-                    for j0 in (0..d1).step_by(BLOCK) {
-                        for i in i0..(i0 + BLOCK).min(d0) {
-                            for j in j0..(j0 + BLOCK).min(d1) {
-                                let src = &a[(i * d1 + j) * d2 + k0..][..ks];
-                                for (dk, &v) in src.iter().enumerate() {
-                                    out[(dk * d1 + j) * d0 + i].write(v);
-                                }
-                            }
-                        }
-                    }
-                }
-            });
-    })
 }
 
 /// One product's operands: (lhs, its (row, column) strides), (rhs, its strides).

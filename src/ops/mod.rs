@@ -5,6 +5,7 @@ mod conv2d;
 #[cfg(test)]
 mod conv2d_tests;
 mod conv_pairs;
+mod conv_taps;
 mod cue_l1;
 mod eltwise;
 mod group_norm;
@@ -12,6 +13,7 @@ mod im2col;
 mod lstm;
 #[cfg(test)]
 mod norm_pool_tests;
+mod permute;
 mod pool;
 mod softmax;
 mod ssim;
@@ -19,7 +21,9 @@ mod ssim;
 mod test_util;
 mod warp;
 
-pub use conv2d::{set_conv_strategy, ConvStrategy, AUTO_MIN_PIXELS, AUTO_PAIRS_MAX_PIXELS};
+pub use conv2d::{
+    set_conv_strategy, ConvStrategy, AUTO_MIN_PIXELS, AUTO_PAIRS_MAX_PIXELS, AUTO_TAPS_MAX_PIXELS,
+};
 pub use cue_l1::{cue_l1_fast, cue_l1_plain, CueL1};
 pub use lstm::{
     lstm_pointwise_fast, lstm_pointwise_plain, lstm_sequence_fast, lstm_sequence_plain,
@@ -119,6 +123,30 @@ pub fn tune_candle_threads() {
     const VAR: &str = "CANDLE_BARRIER_POOL_SPIN_LIMIT";
     if std::env::var_os(VAR).is_none() {
         std::env::set_var(VAR, CANDLE_SPIN_LIMIT.to_string());
+    }
+}
+
+/// Freed blocks up to this size stay in the allocator's heap for reuse instead of going back to
+/// the kernel (glibc's `M_MMAP_THRESHOLD`; 32 MiB is its upper limit on 64-bit).
+pub const MALLOC_MMAP_THRESHOLD: i32 = 32 << 20;
+/// Free memory at the heap's top kept rather than returned to the kernel (`M_TRIM_THRESHOLD`).
+pub const MALLOC_TRIM_THRESHOLD: i32 = 1 << 30;
+
+/// Keeps freed tensor buffers in glibc's heap, unless the user set `GLIBC_TUNABLES`. A training
+/// step allocates and frees hundreds of buffers of 0.1-4 MB (activations, gradients, candle's
+/// zeroed gradient sums). With glibc's defaults each one is a fresh `mmap` or regrown heap, and
+/// every 4 KB page of it faults on first touch: `perf stat` counted about 7,000 faults per
+/// 64x64 training step (234,712 in one `bench train-step` run, 55,864 with these settings, and
+/// then the count no longer grows with the number of steps). Call it first thing in `main`.
+pub fn tune_allocator() {
+    #[cfg(all(target_os = "linux", target_env = "gnu"))]
+    if std::env::var_os("GLIBC_TUNABLES").is_none() {
+        // SAFETY: mallopt only sets allocator parameters (under the allocator's own locks), and
+        // the values are in glibc's documented ranges.
+        unsafe {
+            libc::mallopt(libc::M_MMAP_THRESHOLD, MALLOC_MMAP_THRESHOLD);
+            libc::mallopt(libc::M_TRIM_THRESHOLD, MALLOC_TRIM_THRESHOLD);
+        }
     }
 }
 

@@ -2,9 +2,10 @@
 //! bench uses) and a state that is saved with each checkpoint, so a resumed run continues exactly.
 
 use anyhow::{Context, Result};
-use candle_core::{CpuStorage, InplaceOp2, InplaceOp3, Layout, Tensor, Var};
+use candle_core::{CpuStorage, InplaceOp1, Layout, Tensor, Var};
 use rayon::prelude::*;
 use serde::{Deserialize, Serialize};
+use std::cell::RefCell;
 use std::collections::HashMap;
 use std::path::Path;
 
@@ -111,40 +112,57 @@ impl Optimizer {
     }
 
     /// The update of parameter `i` in place on plain f32 slices: the tensor path's rule, f32 per
-    /// element, with the bias corrections computed once per step in f64. Three passes (first
-    /// moment, second moment, parameter), each over chunks spread on the rayon pool, and nothing
-    /// allocated or copied: the moments and the parameter are updated in their own storage.
+    /// element, with the bias corrections computed once per step in f64. One pass over chunks
+    /// spread on the rayon pool updates the moments and the parameter together, in their own
+    /// storage, nothing allocated or copied. (Three passes, one per moment and one for the
+    /// parameter, read the gradient twice and the moments twice: 10 streams of the parameter's
+    /// size instead of 7.)
     fn fused_step_f32(&mut self, i: usize, g: &Tensor, lr: f64) -> Result<()> {
-        let p = self.params[i].1.as_tensor();
         let g = g.to_dtype(candle_core::DType::F32)?.contiguous()?;
-        match self.kind {
-            OptimizerKind::RmsProp => {
-                self.v[i].inplace_op2(&g, &InPlace::SecondMoment(0.99))?;
-                p.inplace_op3(
-                    &g,
-                    &self.v[i],
-                    &InPlace::RmsPropUpdate {
-                        lr: lr as f32,
-                        eps: 1e-8,
-                    },
-                )?;
-            }
-            OptimizerKind::Adam => {
-                let t = self.steps as i32;
-                self.m[i].inplace_op2(&g, &InPlace::FirstMoment(0.9))?;
-                self.v[i].inplace_op2(&g, &InPlace::SecondMoment(0.999))?;
-                p.inplace_op3(
-                    &self.m[i],
-                    &self.v[i],
-                    &InPlace::AdamUpdate {
-                        lr: lr as f32,
-                        c1: (1.0 - 0.9f64.powi(t)) as f32,
-                        c2: (1.0 - 0.999f64.powi(t)) as f32,
-                        eps: 1e-8,
-                    },
-                )?;
-            }
-        }
+        let (lr, b1, b2, eps) = (lr as f32, 0.9f32, 0.999f32, 1e-8f32);
+        let t = self.steps as i32;
+        let (c1, c2) = (
+            (1.0 - 0.9f64.powi(t)) as f32,
+            (1.0 - 0.999f64.powi(t)) as f32,
+        );
+        let kind = self.kind;
+        let (p, m, v) = (self.params[i].1.as_tensor(), &self.m[i], &self.v[i]);
+        // The gradient is this step's own tensor: lent mutably only to be read.
+        with_f32_mut(&g, |g| {
+            with_f32_mut(p, |w| {
+                with_f32_mut(v, |v| {
+                    same_len(&[g.len(), w.len(), v.len()], "optimiser step")?;
+                    match kind {
+                        OptimizerKind::RmsProp => {
+                            let b = 0.99f32;
+                            w.par_chunks_mut(CHUNK)
+                                .zip(v.par_chunks_mut(CHUNK).zip(g.par_chunks(CHUNK)))
+                                .for_each(|(w, (v, g))| {
+                                    for ((w, v), &g) in w.iter_mut().zip(v).zip(g) {
+                                        *v = b * *v + (1.0 - b) * (g * g);
+                                        *w -= lr * (g / (v.sqrt() + eps));
+                                    }
+                                });
+                            Ok(())
+                        }
+                        OptimizerKind::Adam => with_f32_mut(m, |m| {
+                            same_len(&[g.len(), m.len()], "optimiser step")?;
+                            w.par_chunks_mut(CHUNK)
+                                .zip(m.par_chunks_mut(CHUNK))
+                                .zip(v.par_chunks_mut(CHUNK).zip(g.par_chunks(CHUNK)))
+                                .for_each(|((w, m), (v, g))| {
+                                    for (((w, m), v), &g) in w.iter_mut().zip(m).zip(v).zip(g) {
+                                        *m = b1 * *m + (1.0 - b1) * g;
+                                        *v = b2 * *v + (1.0 - b2) * (g * g);
+                                        *w -= lr * ((*m / c1) / ((*v / c2).sqrt() + eps));
+                                    }
+                                });
+                            Ok(())
+                        }),
+                    }
+                })
+            })
+        })?;
         Ok(())
     }
 
@@ -190,30 +208,11 @@ impl Optimizer {
     }
 }
 
-/// The in-place passes of the fused f32 update (see `Optimizer::fused_step_f32`).
-enum InPlace {
-    /// m = b1 m + (1 - b1) g, on m with source g.
-    FirstMoment(f32),
-    /// v = b2 v + (1 - b2) g^2, on v with source g.
-    SecondMoment(f32),
-    /// w -= lr (m / c1) / (sqrt(v / c2) + eps), on w with sources m, v.
-    AdamUpdate { lr: f32, c1: f32, c2: f32, eps: f32 },
-    /// w -= lr g / (sqrt(v) + eps), on w with sources g, v.
-    RmsPropUpdate { lr: f32, eps: f32 },
-}
-
 /// Entries per task of the passes: large enough that the pool's overhead is small, small
 /// enough that the 2 MB-per-core caches hold a chunk of every operand.
 const CHUNK: usize = 1 << 14;
 
-/// The f32 slice of a contiguous storage, or an error naming the pass.
-fn f32_slice<'a>(s: &'a CpuStorage, l: &Layout, what: &str) -> candle_core::Result<&'a [f32]> {
-    let (CpuStorage::F32(v), Some((a, b))) = (s, l.contiguous_offsets()) else {
-        candle_core::bail!("{what}: wants contiguous f32 storage")
-    };
-    Ok(&v[a..b])
-}
-
+/// The f32 slice of a contiguous storage, or an error naming the caller.
 fn f32_slice_mut<'a>(
     s: &'a mut CpuStorage,
     l: &Layout,
@@ -232,70 +231,29 @@ fn same_len(lens: &[usize], what: &str) -> candle_core::Result<()> {
     Ok(())
 }
 
-impl InplaceOp2 for InPlace {
+/// An in-place op that lends its tensor's f32 data to a closure, once: the way to hold several
+/// tensors' storage mutably at the same time (each nested call locks one more), for the fused
+/// update.
+struct Lend<F>(RefCell<Option<F>>);
+
+impl<F: FnOnce(&mut [f32]) -> candle_core::Result<()>> InplaceOp1 for Lend<F> {
     fn name(&self) -> &'static str {
-        "optimiser-moment"
+        "optimiser-lend"
     }
-    fn cpu_fwd(
-        &self,
-        s1: &mut CpuStorage,
-        l1: &Layout,
-        s2: &CpuStorage,
-        l2: &Layout,
-    ) -> candle_core::Result<()> {
-        const NAME: &str = "optimiser-moment";
-        let dst = f32_slice_mut(s1, l1, NAME)?;
-        let g = f32_slice(s2, l2, NAME)?;
-        same_len(&[dst.len(), g.len()], NAME)?;
-        let (b, square) = match *self {
-            InPlace::FirstMoment(b) => (b, false),
-            InPlace::SecondMoment(b) => (b, true),
-            _ => candle_core::bail!("{NAME}: not a moment pass"),
+    fn cpu_fwd(&self, s: &mut CpuStorage, l: &Layout) -> candle_core::Result<()> {
+        let Some(f) = self.0.borrow_mut().take() else {
+            candle_core::bail!("optimiser-lend: called twice")
         };
-        dst.par_chunks_mut(CHUNK)
-            .zip(g.par_chunks(CHUNK))
-            .for_each(|(d, g)| {
-                for (d, &g) in d.iter_mut().zip(g) {
-                    *d = b * *d + (1.0 - b) * if square { g * g } else { g };
-                }
-            });
-        Ok(())
+        f(f32_slice_mut(s, l, "optimiser-lend")?)
     }
 }
 
-impl InplaceOp3 for InPlace {
-    fn name(&self) -> &'static str {
-        "optimiser-update"
-    }
-    fn cpu_fwd(
-        &self,
-        s1: &mut CpuStorage,
-        l1: &Layout,
-        s2: &CpuStorage,
-        l2: &Layout,
-        s3: &CpuStorage,
-        l3: &Layout,
-    ) -> candle_core::Result<()> {
-        const NAME: &str = "optimiser-update";
-        let w = f32_slice_mut(s1, l1, NAME)?;
-        let a = f32_slice(s2, l2, NAME)?;
-        let v = f32_slice(s3, l3, NAME)?;
-        same_len(&[w.len(), a.len(), v.len()], NAME)?;
-        // `a` is m (Adam) or g (RMSprop); the bias corrections are 1 for RMSprop.
-        let (lr, c1, c2, eps) = match *self {
-            InPlace::AdamUpdate { lr, c1, c2, eps } => (lr, c1, c2, eps),
-            InPlace::RmsPropUpdate { lr, eps } => (lr, 1.0, 1.0, eps),
-            _ => candle_core::bail!("{NAME}: not an update pass"),
-        };
-        w.par_chunks_mut(CHUNK)
-            .zip(a.par_chunks(CHUNK).zip(v.par_chunks(CHUNK)))
-            .for_each(|(w, (a, v))| {
-                for ((w, a), v) in w.iter_mut().zip(a).zip(v) {
-                    *w -= lr * ((*a / c1) / ((*v / c2).sqrt() + eps));
-                }
-            });
-        Ok(())
-    }
+/// Runs `f` on the f32 data of `t` (contiguous, on the CPU), which it may change in place.
+fn with_f32_mut(
+    t: &Tensor,
+    f: impl FnOnce(&mut [f32]) -> candle_core::Result<()>,
+) -> candle_core::Result<()> {
+    t.inplace_op1(&Lend(RefCell::new(Some(f))))
 }
 
 #[cfg(test)]

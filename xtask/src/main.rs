@@ -54,7 +54,7 @@ enum Cmd {
         /// `configs/cpu.toml` and in the peer `torch_reference.py`).
         #[arg(long)]
         automask: bool,
-        /// train-step: the fast convolution's layout: auto, per-image, batched or pairs.
+        /// train-step: the fast convolution's layout: auto, per-image, batched, pairs or taps.
         #[arg(long, default_value = "auto")]
         conv: String,
         /// lstm: hidden size (the AIM's is 256).
@@ -69,6 +69,7 @@ enum Cmd {
 fn main() -> Result<()> {
     // Before any thread starts: candle reads this when its thread pool starts.
     uvonav::ops::tune_candle_threads();
+    uvonav::ops::tune_allocator();
     match Cli::parse().cmd {
         Cmd::Table3 { refine } => table3(refine),
         Cmd::Bench {
@@ -94,7 +95,10 @@ fn main() -> Result<()> {
                     "per-image" => uvonav::ops::ConvStrategy::PerImage,
                     "batched" => uvonav::ops::ConvStrategy::Batched,
                     "pairs" => uvonav::ops::ConvStrategy::Pairs,
-                    other => bail!("--conv: '{other}' (known: auto, per-image, batched, pairs)"),
+                    "taps" => uvonav::ops::ConvStrategy::Taps,
+                    other => {
+                        bail!("--conv: '{other}' (known: auto, per-image, batched, pairs, taps)")
+                    }
                 });
                 train_step::bench(res, width, batch, plain, seconds, detail, automask)
             }
