@@ -5,6 +5,7 @@ use super::eltwise::{dispatch, Kernel, Real};
 use super::im2col::{
     self, col2im, col2im_ld, im2col_ld, inner_par, matmul, split_over_batch, threads, Elem, Geom,
 };
+use super::permute::reverse_axes;
 use super::{conv_pairs, conv_taps};
 use candle_core::{CpuStorage, CustomOp2, Layout, Result, Shape, Tensor};
 use gemm::Parallelism;
@@ -181,19 +182,20 @@ fn grad_weight_batched<T: Elem>(g: &Geom, x: &[T], dy: &[T]) -> Vec<T> {
     let (k, ld) = (g.k(), g.n * g.p());
     let col = im2col_batch(g, x);
     let dyt = rows_by_channel(g, dy);
-    let mut dw = vec![T::ZERO; g.o * k];
-    matmul(
-        (g.o, k, ld),
-        &mut dw[..],
-        (k, 1),
-        false,
-        &dyt,
-        (ld, 1),
-        &col,
-        (1, ld),
-        all_threads(),
-    );
-    dw
+    let dw = im2col::written(g.o * k, |dw| {
+        matmul(
+            (g.o, k, ld),
+            dw,
+            column_major(g.o),
+            false,
+            &dyt,
+            (ld, 1),
+            &col,
+            (1, ld),
+            all_threads(),
+        )
+    });
+    from_column_major(&dw, g.o, k)
 }
 
 /// Most entries of an unfolded tile: 128K (512 KB of f32), so that a tile and gemm's packed
@@ -366,6 +368,21 @@ pub(crate) fn grad_input<T: Elem>(g: &Geom, dy: &[T], w: &[T]) -> Vec<T> {
     dx
 }
 
+/// Destination strides of a weight gradient's (o x k) product: column-major, i.e. grad_w^T
+/// [k][o] in memory, which `from_column_major` turns back. gemm runs the product 2.4x faster
+/// that way (one thread, 32 x 288 x 1024 with the unfolding as the transposed right operand:
+/// 0.32 -> 0.13 ms; 32 x 392 x 1024, the stem's: 0.45 -> 0.19 ms): with a row-major destination
+/// it repacks the row-major unfolding column by column. The transpose back is of the small
+/// result only (o x k, not k x pixels).
+pub(super) fn column_major(o: usize) -> (usize, usize) {
+    (1, o)
+}
+
+/// grad_w [o][k] from its column-major copy [k][o] (see `column_major`).
+pub(super) fn from_column_major<T: Elem>(wt: &[T], o: usize, k: usize) -> Vec<T> {
+    reverse_axes(wt, k, 1, o)
+}
+
 /// grad_w[o][k] = sum_n dY_n[o][p] * col_n^T[p][k]; each thread sums its share of the batch into
 /// its own buffer, and the buffers are added at the end (so no locking on the shared result).
 pub(crate) fn grad_weight<T: Elem>(g: &Geom, x: &[T], dy: &[T]) -> Vec<T> {
@@ -397,7 +414,7 @@ pub(crate) fn grad_weight<T: Elem>(g: &Geom, x: &[T], dy: &[T]) -> Vec<T> {
                     matmul(
                         (g.o, k, tp),
                         &mut dw[..],
-                        (k, 1),
+                        column_major(g.o),
                         !first,
                         &dy_img[oy0 * g.ow..],
                         (p, 1),
@@ -423,7 +440,7 @@ pub(crate) fn grad_weight<T: Elem>(g: &Geom, x: &[T], dy: &[T]) -> Vec<T> {
             *a += b;
         }
     }
-    dw
+    from_column_major(&dw, g.o, k)
 }
 
 /// conv2d(x, w) as a custom op whose backward is two more fast ops.
