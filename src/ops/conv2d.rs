@@ -374,12 +374,12 @@ pub(crate) fn grad_input<T: Elem>(g: &Geom, dy: &[T], w: &[T]) -> Vec<T> {
 /// 0.32 -> 0.13 ms; 32 x 392 x 1024, the stem's: 0.45 -> 0.19 ms): with a row-major destination
 /// it repacks the row-major unfolding column by column. The transpose back is of the small
 /// result only (o x k, not k x pixels).
-pub(super) fn column_major(o: usize) -> (usize, usize) {
+fn column_major(o: usize) -> (usize, usize) {
     (1, o)
 }
 
 /// grad_w [o][k] from its column-major copy [k][o] (see `column_major`).
-pub(super) fn from_column_major<T: Elem>(wt: &[T], o: usize, k: usize) -> Vec<T> {
+fn from_column_major<T: Elem>(wt: &[T], o: usize, k: usize) -> Vec<T> {
     reverse_axes(wt, k, 1, o)
 }
 

@@ -1,5 +1,5 @@
-//! The fast convolution on tiny maps (ResNet18's third stage: 4x4 maps at 64x64 frames, the
-//! last two at 128x128), as one small product per (output pixel, input pixel) pair instead of an
+//! The fast convolution on tiny maps (4x4 outputs: ResNet18's third stage at 64x64 frames, its
+//! last at 128x128), as one small product per (output pixel, input pixel) pair instead of an
 //! unfolding. On the tiniest maps (2x2) `conv_taps` is faster (see `AUTO_TAPS_MAX_PIXELS`).
 //!
 //! On a 4x4 map a 3x3 kernel with padding 1 reads the padding in 11 of its 36 (pixel, tap)
