@@ -66,9 +66,14 @@ fn gather<T: Elem>(
         .collect()
 }
 
+/// Rows per thread's part of 0..m (the last part may be shorter).
+fn part_len(m: usize) -> usize {
+    m.div_ceil(threads()).max(1)
+}
+
 /// 0..m in one range per thread.
 fn parts(m: usize) -> Vec<Range<usize>> {
-    let per = m.div_ceil(threads()).max(1);
+    let per = part_len(m);
     (0..m.div_ceil(per))
         .map(|p| p * per..((p + 1) * per).min(m))
         .collect()
@@ -180,11 +185,12 @@ pub(super) fn grad_weight<T: Elem>(g: &Geom, x: &[T], dy: &[T]) -> Vec<T> {
     let dyg = gather(&reverse_axes(dy, g.n, g.o, g.p()), (g.o, g.n), &taps, |q| {
         q.0
     });
-    let per = parts(g.o).first().map_or(1, |r| r.len());
+    let per = part_len(g.o);
     let row = g.c * nt;
     // Each part owns whole rows o of dW and writes each (o, c, t) once: a tap's product into a
-    // contiguous block, spread into dW's tap-interleaved rows (gemm's own strided store was
-    // slower: its vector stores need unit column stride), and a tap that reads only padding zero.
+    // contiguous block, then spread into dW's tap-interleaved rows (writing through gemm with
+    // column stride 9 measured no better, within the host's noise), and a tap that reads only
+    // padding zero.
     written(g.o * row, |dw| {
         dw.par_chunks_mut(per * row)
             .enumerate()

@@ -133,11 +133,12 @@ pub const MALLOC_MMAP_THRESHOLD: i32 = 32 << 20;
 pub const MALLOC_TRIM_THRESHOLD: i32 = 1 << 30;
 
 /// Keeps freed tensor buffers in glibc's heap, unless the user set `GLIBC_TUNABLES`. A training
-/// step allocates and frees hundreds of buffers of 0.1-4 MB (activations, gradients, candle's
-/// zeroed gradient sums). With glibc's defaults each one is a fresh `mmap` or regrown heap, and
-/// every 4 KB page of it faults on first touch: `perf stat` counted about 7,000 faults per
-/// 64x64 training step (234,712 in one `bench train-step` run, 55,864 with these settings, and
-/// then the count no longer grows with the number of steps). Call it first thing in `main`.
+/// step allocates and frees many buffers of up to a few MB (activations, gradients, candle's
+/// zeroed gradient sums; the 64x64 stem's output is 4 MB). With glibc's defaults they come from
+/// fresh `mmap`s or a heap regrown after trimming, and every 4 KB page faults on first touch.
+/// `perf stat -e page-faults` on `bench train-step --res 64`: 82,270 faults with 1 s of steps
+/// and 238,381 with 6 s by default (about 10,000 per loop iteration), 55,020 and 55,571 with
+/// these settings. Call it first thing in `main`.
 pub fn tune_allocator() {
     #[cfg(all(target_os = "linux", target_env = "gnu"))]
     if std::env::var_os("GLIBC_TUNABLES").is_none() {

@@ -1,14 +1,16 @@
-//! `reverse_axes`: a[d0][d1][d2] -> [d2][d1][d0], the layout change of the pixel-pair
-//! convolution (`conv_pairs`): images-major to pixel-major ([n][ch][pix] -> [pix][ch][n]) and
-//! back, and with d1 = 1 a plain transpose (the weights to tap-major and their gradient back).
+//! `reverse_axes`: a[d0][d1][d2] -> [d2][d1][d0], the layout change of the small-map
+//! convolutions (`conv_pairs`, `conv_taps`): images-major to pixel-major ([n][ch][pix] ->
+//! [pix][ch][n]) and back, and with d1 = 1 a plain transpose (the weights to tap-major and their
+//! gradient back, the column-major weight gradients of `conv2d`).
 //!
 //! For each middle index j it is the transpose of a d0 x d2 matrix, done in 8 x 8 tiles: a tile
 //! reads 8 runs of 8 contiguous elements (fixed i and j, 8 consecutive k) and writes 8 runs of 8
-//! (fixed k and j, 8 consecutive i), with one AVX shuffle network per tile for f32. At most 8
-//! lines are open on either side, so even where the rows are a multiple of 4 KB apart (the
-//! 256-channel 2x2 activations') they fit one L1 set. The first version, an element at a time
-//! with 16 x 16 blocks, was 12% of a 64x64 training step under `perf` (0.8-1.3 ns per element,
-//! 4.5 where rows aliased).
+//! (fixed k and j, 8 consecutive i), with one AVX shuffle network per tile for f32, so at most 8
+//! lines are open on either side (rows a multiple of 4 KB apart, as the 256-channel 2x2
+//! activations' are, share one L1 set; whether the two sides also collide depends on the
+//! buffers' addresses, and (32, 256, 4) still reads 0.6-2.0 ns per element). The first version, an element at a time
+//! with 16 x 16 blocks, was 12% of a 64x64 training step under `perf` (1.2-1.9 ns per element,
+//! 4.5 where rows aliased, timed beside training in the ninth session).
 
 use super::im2col::{threads, written, Elem};
 use rayon::prelude::*;
