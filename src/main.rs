@@ -11,7 +11,8 @@ fn main() {
     // Before any thread starts: candle reads this when its thread pool starts.
     uvonav::ops::tune_candle_threads();
     uvonav::ops::tune_allocator();
-    if let Err(e) = uvonav::cli::run() {
+    // The whole command on a worker of the kernels' thread pool (see `on_pool`).
+    if let Err(e) = uvonav::ops::on_pool(uvonav::cli::run) {
         eprintln!("error: {e:#}");
         std::process::exit(1);
     }

@@ -126,6 +126,22 @@ pub fn tune_candle_threads() {
     }
 }
 
+/// Runs `f` on a worker thread of rayon's global pool, the pool the fast kernels split their
+/// work over, and returns its result; the caller blocks meanwhile. Binaries run their whole
+/// command this way (`main` of `uvonav` and `xtask`). Called from a plain thread, every parallel
+/// kernel is a cold start: its job is queued for the workers, a sleeping worker is woken, and
+/// the calling thread sleeps until the job is done and is woken in turn (two futex round trips
+/// per kernel, hundreds of kernels per training step; futex calls were 6% of a 64x64 step under
+/// `perf`). From a worker, the kernel's first half runs at once on that worker and the other
+/// worker steals the second. Thread-local settings (`set_conv_strategy`) must then be made
+/// inside `f`. Measured in BENCHMARKS.md (eleventh session).
+pub fn on_pool<R: Send>(f: impl FnOnce() -> R + Send) -> R {
+    if rayon::current_thread_index().is_some() {
+        return f();
+    }
+    rayon::scope(|_| f())
+}
+
 /// Freed blocks up to this size stay in the allocator's heap for reuse instead of going back to
 /// the kernel (glibc's `M_MMAP_THRESHOLD`; 32 MiB is its upper limit on 64-bit).
 pub const MALLOC_MMAP_THRESHOLD: i32 = 32 << 20;
@@ -363,5 +379,32 @@ pub fn lstm_sequence(
         lstm_sequence_fast(&xproj, (h0, c0), w_hh)
     } else {
         lstm_sequence_plain(&xproj, (h0, c0), w_hh)
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::on_pool;
+
+    #[test]
+    fn on_pool_runs_on_a_worker_and_nests_inline() {
+        assert!(
+            rayon::current_thread_index().is_none(),
+            "test threads are not workers"
+        );
+        let (outer, inner, sum) = on_pool(|| {
+            let outer = rayon::current_thread_index();
+            // A nested call stays on the same worker (no second hop, no deadlock).
+            let inner = on_pool(rayon::current_thread_index);
+            let sum: u64 = {
+                use rayon::prelude::*;
+                (1..=1000u64).into_par_iter().sum()
+            };
+            (outer, inner, sum)
+        });
+        assert!(outer.is_some(), "f did not run on a pool worker");
+        assert_eq!(outer, inner);
+        assert_eq!(sum, 500_500);
+        assert!(rayon::current_thread_index().is_none());
     }
 }

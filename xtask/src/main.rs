@@ -70,7 +70,14 @@ fn main() -> Result<()> {
     // Before any thread starts: candle reads this when its thread pool starts.
     uvonav::ops::tune_candle_threads();
     uvonav::ops::tune_allocator();
-    match Cli::parse().cmd {
+    let cmd = Cli::parse().cmd;
+    // The whole command on a worker of the kernels' thread pool (see `uvonav::ops::on_pool`),
+    // as `uvonav` runs its commands, so the benchmarks time the same execution.
+    uvonav::ops::on_pool(move || run(cmd))
+}
+
+fn run(cmd: Cmd) -> Result<()> {
+    match cmd {
         Cmd::Table3 { refine } => table3(refine),
         Cmd::Bench {
             name,
