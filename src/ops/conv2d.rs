@@ -198,10 +198,15 @@ fn grad_weight_batched<T: Elem>(g: &Geom, x: &[T], dy: &[T]) -> Vec<T> {
     from_column_major(&dw, g.o, k)
 }
 
-/// Most entries of an unfolded tile: 128K (512 KB of f32), so that a tile and gemm's packed
-/// copy of it stay in one core's L2 cache (2 MB here) instead of streaming from memory. Larger
+/// Most entries of an unfolded tile: 256K (1 MB of f32), half of one core's L2 cache here (2
+/// MB), so that a tile stays there while gemm reads it instead of streaming from memory. Larger
 /// per-image unfoldings (the 7x7 stem: 392 x 4096 entries at 128x128) go by bands of output rows.
-const TILE_ENTRIES: usize = 1 << 17;
+/// Timed alone (f32, 32 images, best of 15, two rounds), the stem at 128x128 with 128K entries
+/// (the earlier limit) against 256K: forward 30.8-31.5 against 26.6-27.3 ms, weight gradient
+/// 34.2-35.3 against 28.4-30.3 (at 64x64: 8.4-8.7 against 6.2-6.8, 8.3-8.8 against 6.5-7.5);
+/// 384K and 512K were no better on the forward; the 32-channel 3x3 convolutions on 32x32 maps
+/// (295K entries per image, banded either way) showed no difference.
+const TILE_ENTRIES: usize = 1 << 18;
 
 thread_local! {
     static TILE_OVERRIDE: Cell<Option<usize>> = const { Cell::new(None) };

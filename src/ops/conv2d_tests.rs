@@ -24,9 +24,10 @@ type Case = (
 /// Odd shapes on purpose: batch 1 (threads inside gemm) and batch >= 2 (threads across images),
 /// non-square 7x5 images, 3->5 and 8->13 channels, strides 1 and 2, padding 0 and 1, a
 /// non-square kernel, a 1x1 kernel, and a 5x5 stride-2 kernel (whose unfolding reads the input's
-/// stride phases, as the 7x7 stem's does); and tiny maps, which `Auto` runs by pixel pairs: a
+/// stride phases; with sides that are multiples of the stride, whole phase planes, as the 7x7
+/// stem's does); and tiny maps, which `Auto` runs by pixel pairs: a
 /// 2x2 map (3x3 kernel, padding 1), a 2x1 map by a 1x1 kernel, and a 4x3 map to 2x2 with stride 2.
-const CASES: [Case; 12] = [
+const CASES: [Case; 15] = [
     (1, 3, 7, 5, 5, 3, 3, 1, 0),
     (1, 3, 7, 5, 5, 3, 3, 2, 1),
     (2, 8, 7, 5, 13, 3, 3, 1, 1),
@@ -41,6 +42,12 @@ const CASES: [Case; 12] = [
     // Stride 1 with output rows as wide as input rows, a kernel wider than the map: the
     // contiguous-run unfolding, with taps that read only padding.
     (2, 3, 3, 2, 4, 5, 5, 1, 2),
+    // Strided kernels wider than 3 on sides that are multiples of the stride, with one output
+    // pixel per input phase pixel: the unfolding reads whole phase planes (`split_phases`), as
+    // the 7x7 stem's does; square and not, strides 2 and 3.
+    (2, 3, 8, 6, 4, 7, 7, 2, 3),
+    (1, 3, 6, 8, 5, 5, 5, 2, 2),
+    (2, 2, 9, 6, 3, 7, 7, 3, 3),
 ];
 
 fn inputs(case: Case, dtype: DType) -> Result<(Tensor, Tensor)> {

@@ -213,10 +213,22 @@ pub(super) fn im2col_ld<T: Elem>(g: &Geom, x: &[T], col: &mut [T], ld: usize) {
     im2col_rows(g, x, src, col, ld, 0, g.oh);
 }
 
-/// For a strided convolution, each input row split into its `stride` phases (phase r holds
-/// columns r, r + s, r + 2s, ...), each `phase_width` long, so that every tap's row of an
-/// unfolding is one contiguous copy instead of a strided gather. None where that does not pay
-/// (stride 1, where `x` itself is already that, and kernels up to 3 wide). `buf` is the caller's reusable storage.
+/// Whether a strided convolution's input splits into whole phase planes (see `split_phases`):
+/// input sides multiples of the stride, and an output grid of one pixel per phase-plane pixel
+/// ("same" padding, as the 7x7 stem's).
+fn phase_planes(g: &Geom) -> bool {
+    let s = g.stride;
+    g.h % s == 0 && g.w % s == 0 && g.oh == g.h / s && g.ow == g.w / s
+}
+
+/// For a strided convolution, the input split into its stride phases, so that every tap's row
+/// of an unfolding is a contiguous copy instead of a strided gather. Where `phase_planes` holds,
+/// in both directions: plane (c, r, q) holds rows r, r + s, ... and columns q, q + s, ... of
+/// channel c, (h / s) x (w / s), and a tap then reads, for consecutive output rows, one
+/// contiguous run of one plane (the stride-1 case's single copy, `shifted_rows`). Otherwise each
+/// input row is split into its `stride` column phases (phase r holds columns r, r + s, ...,
+/// each `phase_width` long). None where that does not pay (stride 1, where `x` itself is already
+/// that, and kernels up to 3 wide). `buf` is the caller's reusable storage.
 pub(super) fn split_phases<'b, T: Elem>(g: &Geom, x: &[T], buf: &'b mut Vec<T>) -> Option<&'b [T]> {
     let s = g.stride;
     // Worth a pass over the input only where many taps read each phase row (the 7x7 stem:
@@ -228,6 +240,30 @@ pub(super) fn split_phases<'b, T: Elem>(g: &Geom, x: &[T], buf: &'b mut Vec<T>) 
     let pw = g.w.div_ceil(s);
     buf.clear();
     buf.resize(g.c * g.h * s * pw, T::ZERO);
+    if phase_planes(g) {
+        let plane = (g.h / s) * pw;
+        for (line, row) in x.chunks_exact(g.w).enumerate() {
+            let (c, iy) = (line / g.h, line % g.h);
+            let at = (c * s + iy % s) * s * plane + (iy / s) * pw;
+            if s == 2 {
+                // The stem's case, pairwise so that it vectorises.
+                let (even, odd) = buf[at..].split_at_mut(plane);
+                let pairs = even[..pw].iter_mut().zip(odd[..pw].iter_mut());
+                for ((e, o), pair) in pairs.zip(row.chunks_exact(2)) {
+                    *e = pair[0];
+                    *o = pair[1];
+                }
+                continue;
+            }
+            for q in 0..s {
+                let dst = &mut buf[at + q * plane..][..pw];
+                for (d, v) in dst.iter_mut().zip(row.iter().skip(q).step_by(s)) {
+                    *d = *v;
+                }
+            }
+        }
+        return Some(buf);
+    }
     for (row, out) in x.chunks_exact(g.w).zip(buf.chunks_exact_mut(s * pw)) {
         for (r, ph) in out.chunks_exact_mut(pw).enumerate() {
             for (d, v) in ph.iter_mut().zip(row.iter().skip(r).step_by(s)) {
@@ -257,10 +293,21 @@ pub(super) fn im2col_rows<T: Elem>(
             for kj in 0..g.kw {
                 let row = ((c * g.kh + ki) * g.kw + kj) * ld;
                 let (lo, hi) = g.ox_range(kj);
+                let dst = &mut col[row..row + (oy1 - oy0) * g.ow];
+                // Input offsets of this tap (output pixel (oy, ox) reads (oy*s + dy, ox*s + dx)).
+                let (dy, dx) = (ki as isize - g.pad as isize, kj as isize - g.pad as isize);
                 if s == 1 && g.ow == g.w && phases.is_none() {
                     let plane = &x[c * g.h * g.w..][..g.h * g.w];
-                    let dst = &mut col[row..row + (oy1 - oy0) * g.ow];
-                    stride1_tap_rows(g, plane, dst, (ki, kj), (lo, hi), (oy0, oy1));
+                    shifted_rows(plane, (g.h, g.w), dst, (dy, dx), (lo, hi), (oy0, oy1));
+                    continue;
+                }
+                if let Some(ph) = phases.filter(|_| phase_planes(g)) {
+                    // The plane of this tap's phases, in which it reads at (oy + dy / s, ox + dx / s).
+                    let (si, plane) = (s as isize, (g.h / s) * pw);
+                    let (r, q) = (dy.rem_euclid(si) as usize, dx.rem_euclid(si) as usize);
+                    let src = &ph[((c * s + r) * s + q) * plane..][..plane];
+                    let shift = (dy.div_euclid(si), dx.div_euclid(si));
+                    shifted_rows(src, (g.h / s, pw), dst, shift, (lo, hi), (oy0, oy1));
                     continue;
                 }
                 for oy in oy0..oy1 {
@@ -299,24 +346,25 @@ pub(super) fn im2col_rows<T: Elem>(
     }
 }
 
-/// One tap's unfolded rows `oy0..oy1` of a stride-1 convolution whose output rows are as wide as
-/// its input rows (`ow == w`, every "same" padding): there the tap's values for consecutive
-/// output rows are one contiguous run of the input plane, shifted by the tap's offset. So the
-/// whole run is one copy, after which the entries that wrapped around a row end (the columns
-/// outside `lo..hi`, which read the padding) are zeroed; rows whose input row is padding are zero.
-/// Per-row copies of 8-32 values each were most of this function's time before.
-fn stride1_tap_rows<T: Elem>(
-    g: &Geom,
+/// One tap's unfolded rows `oy0..oy1` where output pixel (oy, ox) reads `plane[oy + dy][ox +
+/// dx]` of an `h` x `w` plane whose rows are as wide as the output's (a stride-1 convolution with
+/// "same" padding, whose plane is the input channel, or one phase plane of a strided one, see
+/// `split_phases`). There the tap's values for consecutive output rows are one contiguous run of
+/// the plane, shifted by the tap's offset. So the whole run is one copy, after which the entries
+/// that wrapped around a row end (the columns outside `lo..hi`, which read the padding) are
+/// zeroed; rows whose plane row lies outside the plane are zero. Per-row copies of 8-32 values
+/// each were most of the stride-1 unfolding's time before.
+fn shifted_rows<T: Elem>(
     plane: &[T],
+    (h, w): (usize, usize),
     dst: &mut [T],
-    (ki, kj): (usize, usize),
+    (dy, dx): (isize, isize),
     (lo, hi): (usize, usize),
     (oy0, oy1): (usize, usize),
 ) {
-    let w = g.w;
-    // Output rows whose input row oy + ki - pad lies inside the image.
-    let va = oy0.max(g.pad.saturating_sub(ki)).min(oy1);
-    let vb = oy1.min((g.h + g.pad).saturating_sub(ki)).max(va);
+    // Output rows whose plane row oy + dy lies inside the plane.
+    let va = oy0.max((-dy).max(0) as usize).min(oy1);
+    let vb = oy1.min((h as isize - dy).max(0) as usize).max(va);
     if va == vb || lo == hi {
         dst.fill(T::ZERO);
         return;
@@ -325,7 +373,8 @@ fn stride1_tap_rows<T: Elem>(
     dst[(vb - oy0) * w..].fill(T::ZERO);
     let d0 = (va - oy0) * w + lo;
     let d1 = (vb - 1 - oy0) * w + hi;
-    let s0 = (va + ki - g.pad) * w + lo + kj - g.pad;
+    // lo + dx >= 0 and hi - 1 + dx < w (the valid columns), so the run stays inside the plane.
+    let s0 = ((va as isize + dy) * w as isize + lo as isize + dx) as usize;
     dst[d0..d1].copy_from_slice(&plane[s0..s0 + (d1 - d0)]);
     for oy in va..vb {
         let r = &mut dst[(oy - oy0) * w..][..w];
