@@ -218,7 +218,7 @@ pub(super) fn im2col_ld<T: Elem>(g: &Geom, x: &[T], col: &mut [T], ld: usize) {
 /// ("same" padding, as the 7x7 stem's).
 fn phase_planes(g: &Geom) -> bool {
     let s = g.stride;
-    g.h % s == 0 && g.w % s == 0 && g.oh == g.h / s && g.ow == g.w / s
+    g.h.is_multiple_of(s) && g.w.is_multiple_of(s) && g.oh == g.h / s && g.ow == g.w / s
 }
 
 /// For a strided convolution, the input split into its stride phases, so that every tap's row
