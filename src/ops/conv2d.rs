@@ -4,6 +4,7 @@
 use super::eltwise::{dispatch, Kernel, Real};
 use super::im2col::{
     self, col2im, col2im_ld, im2col_ld, inner_par, matmul, split_over_batch, threads, Elem, Geom,
+    Reused,
 };
 use super::permute::reverse_axes;
 use super::{conv_pairs, conv_taps};
@@ -226,7 +227,7 @@ fn band_rows(g: &Geom) -> usize {
 }
 
 /// Per-worker scratch of the per-image paths: the unfolded band and the input's stride phases.
-type Scratch<T> = (Vec<T>, Vec<T>);
+type Scratch<T> = (Reused<T>, Vec<T>);
 
 /// Calls `f(oy0, oy1, band)` for each band of `rows` output rows of image `x`, `band` holding
 /// its unfolding as a [k][(oy1 - oy0) * ow] matrix.
@@ -248,7 +249,7 @@ fn for_each_band<T: Elem>(
 }
 
 fn scratch<T: Elem>(g: &Geom, rows: usize) -> Scratch<T> {
-    (vec![T::ZERO; g.k() * rows * g.ow], Vec::new())
+    (Reused::take(g.k() * rows * g.ow), Vec::new())
 }
 
 /// y[n][o][p] = W[o][k] * col_n[k][p], by bands of output rows (see `TILE_ENTRIES`).
@@ -344,7 +345,7 @@ pub(crate) fn grad_input<T: Elem>(g: &Geom, dy: &[T], w: &[T]) -> Vec<T> {
     let mut dx = vec![T::ZERO; g.n * img_len];
     let batched = split_over_batch(g.n);
     // One buffer per worker, reused: the gemm below overwrites it (no accumulation).
-    let one = |dcol: &mut Vec<T>, (img, dx_img): (usize, &mut [T])| {
+    let one = |dcol: &mut Reused<T>, (img, dx_img): (usize, &mut [T])| {
         // W is [o][k] row-major, so W^T is the same buffer with row stride 1, column stride k.
         matmul(
             (k, p, g.o),
@@ -359,7 +360,7 @@ pub(crate) fn grad_input<T: Elem>(g: &Geom, dy: &[T], w: &[T]) -> Vec<T> {
         );
         col2im(g, dcol, dx_img);
     };
-    let buffer = || vec![T::ZERO; k * p];
+    let buffer = || Reused::take(k * p);
     if batched {
         dx.par_chunks_mut(img_len)
             .enumerate()

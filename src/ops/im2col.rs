@@ -2,7 +2,9 @@
 //! a strided `gemm` call, shared by the forward pass and both gradients.
 
 use gemm::Parallelism;
+use std::cell::Cell;
 use std::mem::MaybeUninit;
+use std::thread::LocalKey;
 /// The sizes of one convolution; everything the kernels need besides the data.
 #[derive(Clone, Copy, Debug)]
 pub(crate) struct Geom {
@@ -82,16 +84,80 @@ pub(crate) trait Elem:
     const ONE: Self;
     /// What [`written`] fills its memory with first in debug builds (the tests): NaN.
     const POISON: Self;
+    /// This thread's spare scratch buffer of this type (see [`Reused`]).
+    fn spare() -> &'static LocalKey<Cell<Vec<Self>>>;
 }
+
+thread_local! {
+    static SPARE_F32: Cell<Vec<f32>> = const { Cell::new(Vec::new()) };
+    static SPARE_F64: Cell<Vec<f64>> = const { Cell::new(Vec::new()) };
+}
+
 impl Elem for f32 {
     const ZERO: f32 = 0.0;
     const ONE: f32 = 1.0;
     const POISON: f32 = f32::NAN;
+    fn spare() -> &'static LocalKey<Cell<Vec<f32>>> {
+        &SPARE_F32
+    }
 }
 impl Elem for f64 {
     const ZERO: f64 = 0.0;
     const ONE: f64 = 1.0;
     const POISON: f64 = f64::NAN;
+    fn spare() -> &'static LocalKey<Cell<Vec<f64>>> {
+        &SPARE_F64
+    }
+}
+
+/// A scratch buffer taken from this thread's spare one and handed back when dropped, so that
+/// the per-call buffers the convolution writes before it reads them (the unfolded bands, the
+/// input gradient's unfolded product) are neither allocated nor zero-filled again on every call:
+/// at 128x128 frames the backward pass alone zero-filled 183 of them, 85 MB, per step. Its
+/// contents are unspecified (left by an earlier use, or zero); in debug builds, as the tests
+/// run, they are NaN-filled when taken, so a read before a write fails the comparisons against
+/// plain candle. A nested take on the same thread finds no spare and allocates.
+pub(super) struct Reused<T: Elem>(Vec<T>);
+
+impl<T: Elem> Reused<T> {
+    pub(super) fn take(n: usize) -> Self {
+        let mut v = T::spare().try_with(|c| c.take()).unwrap_or_default();
+        if v.len() < n {
+            v.resize(n, T::ZERO);
+        }
+        v.truncate(n);
+        if cfg!(debug_assertions) {
+            v.fill(T::POISON);
+        }
+        Reused(v)
+    }
+}
+
+impl<T: Elem> std::ops::Deref for Reused<T> {
+    type Target = [T];
+    fn deref(&self) -> &[T] {
+        &self.0
+    }
+}
+
+impl<T: Elem> std::ops::DerefMut for Reused<T> {
+    fn deref_mut(&mut self) -> &mut [T] {
+        &mut self.0
+    }
+}
+
+impl<T: Elem> Drop for Reused<T> {
+    fn drop(&mut self) {
+        let mut v = std::mem::take(&mut self.0);
+        // Keep the larger of this buffer and a spare a nested take may have left meanwhile.
+        let _ = T::spare().try_with(|c| {
+            let other = c.take();
+            if other.capacity() > v.capacity() {
+                v = other;
+            }
+            c.set(v);
+        });
+    }
 }
 
 /// A vector of `n` elements that `fill` writes, every one of them, into uninitialised memory:
