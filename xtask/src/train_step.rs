@@ -351,6 +351,20 @@ fn op_table(calls: &[OpCall], seconds: f64, detail: bool) -> Result<()> {
             );
         }
     }
-    println!("  machine limit: about 128 GFLOP/s single precision (2 AVX2+FMA cores at ~2 GHz)");
+    // Peak single precision: two FMA units per core, each lane a multiply and an add per cycle,
+    // at an assumed 2 GHz (the clock is not reported here), so only an estimate.
+    #[cfg(target_arch = "x86_64")]
+    let (lanes, isa) = if std::arch::is_x86_feature_detected!("avx512f") {
+        (16, "AVX-512")
+    } else {
+        (8, "AVX2+FMA")
+    };
+    #[cfg(not(target_arch = "x86_64"))]
+    let (lanes, isa) = (4, "128-bit SIMD");
+    let cores = rayon::current_num_threads();
+    println!(
+        "  machine limit: about {} GFLOP/s single precision ({cores} {isa} cores x 2 FMA units at ~2 GHz, an estimate)",
+        cores * lanes * 2 * 2 * 2
+    );
     Ok(())
 }
