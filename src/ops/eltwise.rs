@@ -4,6 +4,8 @@
 use super::im2col::Elem;
 use candle_core::{bail, CpuStorage, CustomOp2, DType, Layout, Result, Shape, Tensor};
 use rayon::prelude::*;
+use std::sync::atomic::{AtomicBool, Ordering};
+use std::sync::Mutex;
 
 /// Elements per rayon task, roughly: below this the split costs more than it saves.
 pub(super) const GRAIN: usize = 1 << 14;
@@ -157,7 +159,49 @@ pub(super) trait Kernel<const N: usize> {
 
 /// Runs `k` on the inputs' contiguous f32 or f64 data (the first input's dtype decides; all must
 /// share it): the dtype dispatch of a custom op's `cpu_fwd`, in one place.
+/// Whether `dispatch` times each fast op (see `set_op_timing`).
+static TIMING: AtomicBool = AtomicBool::new(false);
+/// Per op name: calls and seconds, while `TIMING` is on.
+static TIMES: Mutex<Vec<(&'static str, usize, f64)>> = Mutex::new(Vec::new());
+
+/// Starts (clearing earlier figures) or stops timing every fast op call as it runs, inside the
+/// real step rather than replayed alone (`cargo xtask bench train-step --detail`). Each call is
+/// timed on the thread that makes it, from its inputs to its output.
+pub fn set_op_timing(on: bool) {
+    if on {
+        TIMES.lock().unwrap_or_else(|e| e.into_inner()).clear();
+    }
+    TIMING.store(on, Ordering::Relaxed);
+}
+
+/// The fast ops' (name, calls, seconds) since `set_op_timing(true)`, in order of first call.
+pub fn op_times() -> Vec<(&'static str, usize, f64)> {
+    TIMES.lock().unwrap_or_else(|e| e.into_inner()).clone()
+}
+
 pub(super) fn dispatch<const N: usize, K: Kernel<N>>(
+    name: &'static str,
+    args: [(&CpuStorage, &Layout); N],
+    k: &K,
+) -> Result<CpuStorage> {
+    if TIMING.load(Ordering::Relaxed) {
+        let t = std::time::Instant::now();
+        let out = dispatch_untimed(name, args, k);
+        let dt = t.elapsed().as_secs_f64();
+        let mut times = TIMES.lock().unwrap_or_else(|e| e.into_inner());
+        match times.iter_mut().find(|e| e.0 == name) {
+            Some(e) => {
+                e.1 += 1;
+                e.2 += dt;
+            }
+            None => times.push((name, 1, dt)),
+        }
+        return out;
+    }
+    dispatch_untimed(name, args, k)
+}
+
+fn dispatch_untimed<const N: usize, K: Kernel<N>>(
     name: &str,
     args: [(&CpuStorage, &Layout); N],
     k: &K,
@@ -211,7 +255,7 @@ struct ReluMask;
 
 /// Checks that the two inputs of an elementwise op share a shape, then runs `k` on them.
 fn binary<K: Kernel<2>>(
-    name: &str,
+    name: &'static str,
     (s1, l1): (&CpuStorage, &Layout),
     (s2, l2): (&CpuStorage, &Layout),
     k: &K,
@@ -294,5 +338,29 @@ pub(crate) fn add_relu_fast(a: &Tensor, b: &Tensor) -> Result<Tensor> {
         a.contiguous()?.apply_op2(&b.contiguous()?, AddRelu)
     } else {
         add_relu_plain(a, b)
+    }
+}
+
+#[cfg(test)]
+mod timing_tests {
+    use super::{op_times, set_op_timing};
+    use candle_core::{Device, Tensor};
+
+    #[test]
+    fn op_timing_counts_fast_op_calls() -> candle_core::Result<()> {
+        let dev = Device::Cpu;
+        let a = Tensor::arange(-4f32, 4.0, &dev)?;
+        let b = Tensor::ones(8, candle_core::DType::F32, &dev)?;
+        set_op_timing(true);
+        crate::ops::add_relu_fast(&a, &b)?;
+        crate::ops::add_relu_fast(&a, &b)?;
+        let times = op_times();
+        set_op_timing(false);
+        let row = times.iter().find(|t| t.0 == "fast-add-relu");
+        let (_, calls, secs) = row.expect("add-relu was not timed");
+        // The switch is process-wide: tests running beside this one may add calls.
+        assert!(*calls >= 2, "{times:?}");
+        assert!(*secs >= 0.0);
+        Ok(())
     }
 }

@@ -25,6 +25,7 @@ pub use conv2d::{
     set_conv_strategy, ConvStrategy, AUTO_MIN_PIXELS, AUTO_PAIRS_MAX_PIXELS, AUTO_TAPS_MAX_PIXELS,
 };
 pub use cue_l1::{cue_l1_fast, cue_l1_plain, CueL1};
+pub use eltwise::{op_times, set_op_timing};
 pub use lstm::{
     lstm_pointwise_fast, lstm_pointwise_plain, lstm_sequence_fast, lstm_sequence_plain,
 };

@@ -141,6 +141,39 @@ pub fn bench(
         median(t_bwd) * 1e3,
         median(t_adam) * 1e3
     );
+    if !plain {
+        // The fast ops timed inside a few more real steps (loss forward, backward, Adam).
+        const TIMED: usize = 3;
+        ops::set_op_timing(true);
+        let s = Instant::now();
+        for _ in 0..TIMED {
+            let (loss, _) = step_loss(
+                &net,
+                &bt,
+                &rays,
+                &loss_cfg,
+                Supervision::Photometric,
+                &noise,
+            )?;
+            let grads = loss.backward()?;
+            opt.step(&grads, 1e-4)?;
+        }
+        let per_step = s.elapsed().as_secs_f64() * 1e3 / TIMED as f64;
+        ops::set_op_timing(false);
+        let mut times = ops::op_times();
+        times.sort_by(|a, b| b.2.total_cmp(&a.2));
+        println!("  fast op, timed inside the step              calls   ms per step");
+        let mut fast = 0.0;
+        for (name, calls, secs) in &times {
+            let ms = secs * 1e3 / TIMED as f64;
+            fast += ms;
+            println!("  {name:<44} {:>5}   {ms:>10.2}", calls / TIMED);
+        }
+        println!(
+            "  all fast ops {fast:.1} ms of a {per_step:.1} ms step; the rest ({:.1} ms) is candle's own ops and its backward's bookkeeping",
+            per_step - fast
+        );
+    }
     op_table(&calls, seconds.min(3.0), detail)
 }
 
