@@ -168,61 +168,62 @@ fn grad_sums<T: Real>(x: &[T], y: &[T], dy: &[T], mean: f64, relu: bool) -> (f64
 fn backward<T: Real>(g: &GnGeom, gamma: &[f64], x: &[T], y: &[T], dy: &[T]) -> Vec<T> {
     let (cpg, hw, block) = (g.cpg(), g.hw, g.block());
     let len = x.len();
-    let mut out = vec![T::ZERO; len + 2 * g.c];
-    let (dx, tail) = out.split_at_mut(len);
-    // Per (image, channel): [sum dy', sum dy' * xhat]; summed over images at the end.
-    let mut sums = vec![[0.0f64; 2]; g.n * g.c];
-    dx.par_chunks_mut(block)
-        .zip(sums.par_chunks_mut(cpg))
-        .zip(x.par_chunks(block))
-        .zip(y.par_chunks(block))
-        .zip(dy.par_chunks(block))
-        .enumerate()
-        .with_min_len(min_blocks(block))
-        .for_each(|(b, ((((dxb, sb), xb), yb), dyb))| {
-            let (mean, rstd) = stats(xb, g.eps);
-            let gam = &gamma[(b % g.groups) * cpg..][..cpg];
-            let (mut mean_dxhat, mut mean_dxhat_xhat) = (0.0, 0.0);
-            for (ci, s) in sb.iter_mut().enumerate() {
-                let r = ci * hw..(ci + 1) * hw;
-                let (s1, s2) = grad_sums(&xb[r.clone()], &yb[r.clone()], &dyb[r], mean, g.relu);
-                *s = [s1, rstd * s2];
-                mean_dxhat += gam[ci] * s1;
-                mean_dxhat_xhat += gam[ci] * rstd * s2;
-            }
-            mean_dxhat /= block as f64;
-            mean_dxhat_xhat /= block as f64;
-            // dx = dy' * (rstd gamma_c) + (x - mean) * (-rstd^2 mean(dxhat xhat)) - rstd mean(dxhat)
-            let m = T::from_f64(mean);
-            let bc = T::from_f64(-rstd * rstd * mean_dxhat_xhat);
-            let dc = T::from_f64(-rstd * mean_dxhat);
-            for (ci, dxc) in dxb.chunks_exact_mut(hw).enumerate() {
-                let ac = T::from_f64(rstd * gam[ci]);
-                let r = ci * hw..(ci + 1) * hw;
-                let (xs, ds, ys) = (&xb[r.clone()], &dyb[r.clone()], &yb[r]);
-                if g.relu {
-                    for (((o, &xv), &d), &yv) in dxc.iter_mut().zip(xs).zip(ds).zip(ys) {
-                        let d = if yv > T::ZERO { d } else { T::ZERO };
-                        *o = d * ac + (xv - m) * bc + dc;
-                    }
-                } else {
-                    for ((o, &xv), &d) in dxc.iter_mut().zip(xs).zip(ds) {
-                        *o = d * ac + (xv - m) * bc + dc;
+    // Every element is written: dx block by block (blocks tile it), then dgamma and dbeta.
+    super::im2col::written(len + 2 * g.c, |out| {
+        let (dx, tail) = out.split_at_mut(len);
+        // Per (image, channel): [sum dy', sum dy' * xhat]; summed over images at the end.
+        let mut sums = vec![[0.0f64; 2]; g.n * g.c];
+        dx.par_chunks_mut(block)
+            .zip(sums.par_chunks_mut(cpg))
+            .zip(x.par_chunks(block))
+            .zip(y.par_chunks(block))
+            .zip(dy.par_chunks(block))
+            .enumerate()
+            .with_min_len(min_blocks(block))
+            .for_each(|(b, ((((dxb, sb), xb), yb), dyb))| {
+                let (mean, rstd) = stats(xb, g.eps);
+                let gam = &gamma[(b % g.groups) * cpg..][..cpg];
+                let (mut mean_dxhat, mut mean_dxhat_xhat) = (0.0, 0.0);
+                for (ci, s) in sb.iter_mut().enumerate() {
+                    let r = ci * hw..(ci + 1) * hw;
+                    let (s1, s2) = grad_sums(&xb[r.clone()], &yb[r.clone()], &dyb[r], mean, g.relu);
+                    *s = [s1, rstd * s2];
+                    mean_dxhat += gam[ci] * s1;
+                    mean_dxhat_xhat += gam[ci] * rstd * s2;
+                }
+                mean_dxhat /= block as f64;
+                mean_dxhat_xhat /= block as f64;
+                // dx = dy' * (rstd gamma_c) + (x - mean) * (-rstd^2 mean(dxhat xhat)) - rstd mean(dxhat)
+                let m = T::from_f64(mean);
+                let bc = T::from_f64(-rstd * rstd * mean_dxhat_xhat);
+                let dc = T::from_f64(-rstd * mean_dxhat);
+                for (ci, dxc) in dxb.chunks_exact_mut(hw).enumerate() {
+                    let ac = T::from_f64(rstd * gam[ci]);
+                    let r = ci * hw..(ci + 1) * hw;
+                    let (xs, ds, ys) = (&xb[r.clone()], &dyb[r.clone()], &yb[r]);
+                    if g.relu {
+                        for (((o, &xv), &d), &yv) in dxc.iter_mut().zip(xs).zip(ds).zip(ys) {
+                            let d = if yv > T::ZERO { d } else { T::ZERO };
+                            o.write(d * ac + (xv - m) * bc + dc);
+                        }
+                    } else {
+                        for ((o, &xv), &d) in dxc.iter_mut().zip(xs).zip(ds) {
+                            o.write(d * ac + (xv - m) * bc + dc);
+                        }
                     }
                 }
+            });
+        for c in 0..g.c {
+            let (mut db, mut dg) = (0.0, 0.0);
+            for n in 0..g.n {
+                let [s1, s2] = sums[n * g.c + c];
+                db += s1;
+                dg += s2;
             }
-        });
-    for c in 0..g.c {
-        let (mut db, mut dg) = (0.0, 0.0);
-        for n in 0..g.n {
-            let [s1, s2] = sums[n * g.c + c];
-            db += s1;
-            dg += s2;
+            tail[c].write(T::from_f64(dg));
+            tail[g.c + c].write(T::from_f64(db));
         }
-        tail[c] = T::from_f64(dg);
-        tail[g.c + c] = T::from_f64(db);
-    }
-    out
+    })
 }
 
 /// group_norm(x, gamma, beta) as a custom op whose backward is one more fast op.
