@@ -131,9 +131,9 @@ pub fn tune_candle_threads() {
 /// work over, and returns its result; the caller blocks meanwhile. Binaries run their whole
 /// command this way (`main` of `uvonav` and `xtask`). Called from a plain thread, every parallel
 /// kernel is a cold start: its job is queued for the workers, a sleeping worker is woken, and
-/// the calling thread sleeps until the job is done and is woken in turn (two futex round trips
-/// per kernel, hundreds of kernels per training step; futex calls were 6% of a 64x64 step under
-/// `perf`). From a worker, the kernel's first half runs at once on that worker and the other
+/// the calling thread sleeps until the job is done and is woken in turn, for each of the
+/// hundreds of kernels of a training step (futex system calls were 6% of a 64x64 step's
+/// samples under `perf`). From a worker, the kernel's first half runs at once on that worker and the other
 /// worker steals the second. Thread-local settings (`set_conv_strategy`) must then be made
 /// inside `f`. Measured in BENCHMARKS.md (eleventh session).
 pub fn on_pool<R: Send>(f: impl FnOnce() -> R + Send) -> R {
