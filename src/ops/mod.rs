@@ -133,9 +133,9 @@ pub fn tune_candle_threads() {
 /// kernel is a cold start: its job is queued for the workers, a sleeping worker is woken, and
 /// the calling thread sleeps until the job is done and is woken in turn, for each of the
 /// hundreds of kernels of a training step (futex system calls were 6% of a 64x64 step's
-/// samples under `perf`). From a worker, the kernel's first half runs at once on that worker and the other
-/// worker steals the second. Thread-local settings (`set_conv_strategy`) must then be made
-/// inside `f`. Measured in BENCHMARKS.md (eleventh session).
+/// samples under `perf`). From a worker, a kernel's work starts at once on that worker and the
+/// other worker steals its share. Thread-local settings (`set_conv_strategy`) must then be
+/// made inside `f`. Measured in BENCHMARKS.md (eleventh session).
 pub fn on_pool<R: Send>(f: impl FnOnce() -> R + Send) -> R {
     if rayon::current_thread_index().is_some() {
         return f();
