@@ -193,7 +193,8 @@ fn backward<T: Real>(g: &GnGeom, gamma: &[f64], x: &[T], y: &[T], dy: &[T]) -> V
                 }
                 mean_dxhat /= block as f64;
                 mean_dxhat_xhat /= block as f64;
-                // dx = dy' * (rstd gamma_c) + (x - mean) * (-rstd^2 mean(dxhat xhat)) - rstd mean(dxhat)
+                // dx = dy' * (rstd gamma_c) + (x - mean) * (-rstd^2 mean(dxhat xhat))
+                //      - rstd mean(dxhat)
                 let m = T::from_f64(mean);
                 let bc = T::from_f64(-rstd * rstd * mean_dxhat_xhat);
                 let dc = T::from_f64(-rstd * mean_dxhat);

@@ -298,8 +298,8 @@ fn phase_planes(g: &Geom) -> bool {
 pub(super) fn split_phases<'b, T: Elem>(g: &Geom, x: &[T], buf: &'b mut Vec<T>) -> Option<&'b [T]> {
     let s = g.stride;
     // Worth a pass over the input only where many taps read each phase row (the 7x7 stem:
-    // 42 -> 66 GFLOP/s forward + backward at 128x128, measured together with the banding); a 1x1 or 3x3 strided tap row
-    // is gathered directly.
+    // 42 -> 66 GFLOP/s forward + backward at 128x128, measured together with the banding); a
+    // 1x1 or 3x3 strided tap row is gathered directly.
     if s == 1 || g.kw <= 3 {
         return None;
     }
@@ -368,7 +368,7 @@ pub(super) fn im2col_rows<T: Elem>(
                     continue;
                 }
                 if let Some(ph) = phases.filter(|_| phase_planes(g)) {
-                    // The plane of this tap's phases, in which it reads at (oy + dy / s, ox + dx / s).
+                    // This tap's phase plane; it reads there at (oy + dy / s, ox + dx / s).
                     let (si, plane) = (s as isize, (g.h / s) * pw);
                     let (r, q) = (dy.rem_euclid(si) as usize, dx.rem_euclid(si) as usize);
                     let src = &ph[((c * s + r) * s + q) * plane..][..plane];
