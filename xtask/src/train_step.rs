@@ -87,6 +87,17 @@ pub fn bench(
     let (mut t_net, mut t_loss, mut t_bwd, mut t_adam) =
         (Vec::new(), Vec::new(), Vec::new(), Vec::new());
     let mut calls = Vec::new();
+    // The step's loss (network forward included), as training computes it.
+    let loss_of = || {
+        step_loss(
+            &net,
+            &bt,
+            &rays,
+            &loss_cfg,
+            Supervision::Photometric,
+            &noise,
+        )
+    };
     let t0 = Instant::now();
     let mut i = 0;
     while i < 3 || (t0.elapsed().as_secs_f64() < seconds && i < 40) {
@@ -95,16 +106,7 @@ pub fn bench(
         let tn = s.elapsed().as_secs_f64();
         drop(out);
         let s = Instant::now();
-        let (res_loss, c) = ops::record_calls(|| {
-            step_loss(
-                &net,
-                &bt,
-                &rays,
-                &loss_cfg,
-                Supervision::Photometric,
-                &noise,
-            )
-        });
+        let (res_loss, c) = ops::record_calls(loss_of);
         let (loss, _) = res_loss?;
         let tl = s.elapsed().as_secs_f64();
         let s = Instant::now();
@@ -147,14 +149,7 @@ pub fn bench(
         ops::set_op_timing(true);
         let s = Instant::now();
         for _ in 0..TIMED {
-            let (loss, _) = step_loss(
-                &net,
-                &bt,
-                &rays,
-                &loss_cfg,
-                Supervision::Photometric,
-                &noise,
-            )?;
+            let (loss, _) = loss_of()?;
             let grads = loss.backward()?;
             opt.step(&grads, 1e-4)?;
         }
