@@ -165,7 +165,7 @@ pub fn bench(
             println!("  {name:<44} {:>5}   {ms:>10.2}", calls / TIMED);
         }
         println!(
-            "  all fast ops {fast:.1} ms of a {per_step:.1} ms step; the rest ({:.1} ms) is candle's own ops and its backward's bookkeeping",
+            "  all fast ops {fast:.1} ms of a {per_step:.1} ms step; the rest ({:.1} ms) is candle's own ops, its backward's bookkeeping and the Adam step",
             per_step - fast
         );
     }
