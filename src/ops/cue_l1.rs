@@ -18,7 +18,12 @@ pub struct CueL1 {
 }
 
 impl CueL1 {
-    fn check(&self, src: &Tensor, tgt: &Tensor, depth_ref: &Tensor) -> Result<(usize, usize)> {
+    pub(super) fn check(
+        &self,
+        src: &Tensor,
+        tgt: &Tensor,
+        depth_ref: &Tensor,
+    ) -> Result<(usize, usize)> {
         let (b, c, h, w) = src.dims4()?;
         if tgt.dims() != src.dims() || depth_ref.dims() != [b, 1, h, w] {
             bail!(
@@ -77,6 +82,38 @@ pub fn cue_l1_fast(src: &Tensor, tgt: &Tensor, depth_ref: &Tensor, op: &CueL1) -
     )
 }
 
+/// (B, 2, hw) planes as two (B, hw) lists: per image the first plane, then the second.
+pub(super) fn unpack_planes<T: Real>(dg: &[T], hw: usize) -> (Vec<T>, Vec<T>) {
+    let (mut d, mut g) = (
+        Vec::with_capacity(dg.len() / 2),
+        Vec::with_capacity(dg.len() / 2),
+    );
+    for img in dg.chunks_exact(2 * hw) {
+        d.extend_from_slice(&img[..hw]);
+        g.extend_from_slice(&img[hw..]);
+    }
+    (d, g)
+}
+
+/// Runs a gradient op of (src, tgt, [depth_ref; g] stacked on dim 1) that returns the flat
+/// [d src | d depth_ref], and splits that into the two gradients, (B, C, H, W) and (B, 1, H, W).
+pub(super) fn grads_via(
+    src: &Tensor,
+    tgt: &Tensor,
+    depth_ref: &Tensor,
+    g: &Tensor,
+    op: &impl CustomOp3,
+) -> Result<(Tensor, Tensor)> {
+    let (b, c, h, w) = src.dims4()?;
+    // The reference map and the incoming gradient travel as one (B, 2, H, W) input.
+    let dg = Tensor::cat(&[depth_ref, &g.contiguous()?], 1)?;
+    let packed = src.apply_op3_no_bwd(tgt, &dg, op)?;
+    let n = b * h * w;
+    let d_src = packed.narrow(0, 0, n * c)?.reshape((b, c, h, w))?;
+    let d_ref = packed.narrow(0, n * c, n)?.reshape((b, 1, h, w))?;
+    Ok((d_src, d_ref))
+}
+
 struct Fused(CueL1);
 /// (src, tgt, [depth_ref; g] stacked on dim 1) -> flat [d src | d depth_ref]; no backward.
 struct FusedGrad(CueL1);
@@ -125,7 +162,14 @@ fn bands<T: Real>(out: &mut [T], hw: usize, f: impl Fn(usize, usize, &mut [T]) +
     });
 }
 
-fn forward<T: Real>(op: &CueL1, s: &[T], t: &[T], d: &[T], c: usize, hw: usize) -> Vec<T> {
+pub(super) fn forward<T: Real>(
+    op: &CueL1,
+    s: &[T],
+    t: &[T],
+    d: &[T],
+    c: usize,
+    hw: usize,
+) -> Vec<T> {
     let mut out = vec![T::ZERO; d.len()];
     bands(&mut out, hw, |b, at, ob| {
         let (si, ti, di) = (&s[b * c * hw..], &t[b * c * hw..], &d[b * hw..][..hw]);
@@ -145,7 +189,7 @@ fn forward<T: Real>(op: &CueL1, s: &[T], t: &[T], d: &[T], c: usize, hw: usize) 
 }
 
 /// Flat [d src (B, C, hw) | d depth_ref (B, hw)] from the incoming gradient `g` (B, hw).
-fn backward<T: Real>(
+pub(super) fn backward<T: Real>(
     op: &CueL1,
     s: &[T],
     t: &[T],
@@ -199,14 +243,7 @@ impl Kernel<3> for BackwardKernel<'_> {
     /// `dg` is (B, 2, hw): per image its reference plane, then its gradient plane.
     fn run<T: Real>(&self, [s, t, dg]: [&[T]; 3]) -> Vec<T> {
         let hw = self.2;
-        let (mut d, mut g) = (
-            Vec::with_capacity(dg.len() / 2),
-            Vec::with_capacity(dg.len() / 2),
-        );
-        for img in dg.chunks_exact(2 * hw) {
-            d.extend_from_slice(&img[..hw]);
-            g.extend_from_slice(&img[hw..]);
-        }
+        let (d, g) = unpack_planes(dg, hw);
         backward(self.0, s, t, &d, &g, self.1, hw)
     }
 }
@@ -237,13 +274,8 @@ impl CustomOp3 for Fused {
         _res: &Tensor,
         g: &Tensor,
     ) -> Result<(Option<Tensor>, Option<Tensor>, Option<Tensor>)> {
-        let (b, c, h, w) = src.dims4()?;
-        // The reference map and the incoming gradient travel as one (B, 2, H, W) input.
-        let dg = Tensor::cat(&[depth_ref, &g.contiguous()?], 1)?;
-        let packed = src.apply_op3_no_bwd(tgt, &dg, &FusedGrad(self.0.clone()))?;
-        let n = b * h * w;
-        let d_src = packed.narrow(0, 0, n * c)?.reshape((b, c, h, w))?;
-        let d_ref = packed.narrow(0, n * c, n)?.reshape((b, 1, h, w))?;
+        let c = src.dim(1)?;
+        let (d_src, d_ref) = grads_via(src, tgt, depth_ref, g, &FusedGrad(self.0.clone()))?;
         // The target is data in the loss; should it be tracked, its gradient is minus the
         // source's on every channel it is the reference of.
         let d_tgt = if tgt.track_op() {

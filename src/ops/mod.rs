@@ -14,7 +14,9 @@ mod lstm;
 #[cfg(test)]
 mod norm_pool_tests;
 mod permute;
+mod pixel_error;
 mod pool;
+mod reproject;
 mod softmax;
 mod ssim;
 #[cfg(test)]
@@ -29,6 +31,8 @@ pub use eltwise::{op_times, set_op_timing};
 pub use lstm::{
     lstm_pointwise_fast, lstm_pointwise_plain, lstm_sequence_fast, lstm_sequence_plain,
 };
+pub use pixel_error::{pixel_error_fast, pixel_error_plain, PixelError};
+pub use reproject::{reproject_fast, reproject_plain, Pinhole};
 pub use softmax::{softmax_expectation, softmax_expectation_fast, softmax_expectation_plain};
 pub use ssim::{ssim_dissimilarity_fast, ssim_dissimilarity_plain};
 pub use warp::{bilinear_sample, bilinear_sample_fast, bilinear_sample_plain, inside_mask};
@@ -96,6 +100,39 @@ pub fn ssim_dissimilarity(x: &Tensor, y: &Tensor) -> Result<Tensor> {
         ssim_dissimilarity_fast(x, y)
     } else {
         ssim_dissimilarity_plain(x, y)
+    }
+}
+
+/// The reprojection loss's per-pixel error (B, 1, H, W): the L1 terms of `cue_l1` plus the
+/// weighted channel mean of the SSIM dissimilarity over `op.ssim_channels` (see `pixel_error`).
+pub fn pixel_error(
+    src: &Tensor,
+    tgt: &Tensor,
+    depth_ref: &Tensor,
+    op: &PixelError,
+) -> Result<Tensor> {
+    if fast_ops() {
+        pixel_error_fast(src, tgt, depth_ref, op)
+    } else {
+        pixel_error_plain(src, tgt, depth_ref, op)
+    }
+}
+
+/// Every target pixel of `depth` (B, N) with rays `rx`, `ry` (1, N) moved by the planar motion
+/// (dx, dz, dyaw), each (B,), into the source camera: (u, v, source depth), (B, N) each; the
+/// projection's divisor is clamped below at `min_depth` (see `reproject_fast`).
+pub fn reproject(
+    depth: &Tensor,
+    rx: &Tensor,
+    ry: &Tensor,
+    motion: [&Tensor; 3],
+    cam: Pinhole,
+    min_depth: f64,
+) -> Result<[Tensor; 3]> {
+    if fast_ops() {
+        reproject_fast(depth, rx, ry, motion, cam, min_depth)
+    } else {
+        reproject_plain(depth, rx, ry, motion, cam, min_depth)
     }
 }
 

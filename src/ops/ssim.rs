@@ -159,28 +159,103 @@ fn terms(mx: f64, my: f64, exx: f64, eyy: f64, exy: f64) -> (f64, f64, f64, f64)
     )
 }
 
+/// f64 scratch planes that `plane_forward` needs.
+pub(super) const FORWARD_SCRATCH: usize = 7;
+/// f64 scratch planes that `plane_backward` needs.
+pub(super) const BACKWARD_SCRATCH: usize = 11;
+
+/// The dissimilarity of one plane pair: `emit(i, value)` per pixel. `buf` holds
+/// `FORWARD_SCRATCH` planes.
+pub(super) fn plane_forward<T: Real>(
+    xp: &[T],
+    yp: &[T],
+    h: usize,
+    w: usize,
+    buf: &mut [f64],
+    mut emit: impl FnMut(usize, f64),
+) {
+    let n = h * w;
+    let (m, tmp) = buf.split_at_mut(5 * n);
+    plane_stats(xp, yp, h, w, m, tmp);
+    for i in 0..n {
+        let (a, b, c, d) = terms(m[i], m[n + i], m[2 * n + i], m[3 * n + i], m[4 * n + i]);
+        emit(i, (0.5 - 0.5 * a * b / (c * d)).clamp(0.0, 1.0));
+    }
+}
+
 fn forward<T: Real>(x: &[T], y: &[T], h: usize, w: usize) -> Vec<T> {
     let n = h * w;
     let mut out = vec![T::ZERO; x.len()];
     out.par_chunks_mut(n).enumerate().for_each_init(
-        // Per worker: the five statistic maps and two planes of work space.
-        || vec![0.0f64; 7 * n],
+        || vec![0.0f64; FORWARD_SCRATCH * n],
         |buf, (pl, o)| {
             let (xp, yp) = (&x[pl * n..][..n], &y[pl * n..][..n]);
-            let (m, tmp) = buf.split_at_mut(5 * n);
-            plane_stats(xp, yp, h, w, m, tmp);
-            for (i, o) in o.iter_mut().enumerate() {
-                let (a, b, c, d) = terms(m[i], m[n + i], m[2 * n + i], m[3 * n + i], m[4 * n + i]);
-                *o = T::from_f64((0.5 - 0.5 * a * b / (c * d)).clamp(0.0, 1.0));
-            }
+            plane_forward(xp, yp, h, w, buf, |i, v| o[i] = T::from_f64(v));
         },
     );
     out
 }
 
-/// Gradients (dx, dy) packed one after the other: each pixel's gradient with respect to its
-/// window's five statistics (zero where the output is clamped), taken back through the box
-/// mean's adjoint to the pixels the window averaged.
+/// Adds the gradient of sum_i scale g[i] dissim[i] over one plane pair to `dxp` (and `dyp`):
+/// each pixel's gradient with respect to its window's five statistics (zero where the output is
+/// clamped), taken back through the box mean's adjoint to the pixels the window averaged.
+/// `buf` holds `BACKWARD_SCRATCH` planes.
+#[allow(clippy::too_many_arguments)]
+pub(super) fn plane_backward<T: Real>(
+    (xp, yp, gp): (&[T], &[T], &[T]),
+    scale: f64,
+    h: usize,
+    w: usize,
+    buf: &mut [f64],
+    dxp: &mut [T],
+    dyp: Option<&mut [T]>,
+) {
+    let n = h * w;
+    let (m, rest) = buf.split_at_mut(5 * n);
+    let (wg, tmp) = rest.split_at_mut(4 * n);
+    plane_stats(xp, yp, h, w, m, tmp);
+    // Window gradients with respect to mx, my, Exx (= Eyy's), Exy.
+    for i in 0..n {
+        let (mx, my) = (m[i], m[n + i]);
+        let (a, b, c, d) = terms(mx, my, m[2 * n + i], m[3 * n + i], m[4 * n + i]);
+        let idx = a * b / (c * d);
+        let v = 0.5 - 0.5 * idx;
+        let live = v > 0.0 && v < 1.0; // clamped: no gradient
+        let up = if live {
+            -0.5 * scale * gp[i].to_f64()
+        } else {
+            0.0
+        };
+        let (da, db) = (b / (c * d), a / (c * d));
+        let (dc, dd) = (-idx / c, -idx / d);
+        wg[i] = up * (2.0 * my * (da - db) + 2.0 * mx * (dc - dd));
+        wg[n + i] = up * (2.0 * mx * (da - db) + 2.0 * my * (dc - dd));
+        wg[2 * n + i] = up * dd;
+        wg[3 * n + i] = up * 2.0 * db;
+    }
+    // Back through the box: each map's adjoint, in place of the map.
+    let (plane, work) = tmp.split_at_mut(n);
+    for k in 0..4 {
+        let map = &mut wg[k * n..][..n];
+        box_sum_adjoint(map, plane, &mut work[..n], h, w);
+        map.copy_from_slice(plane);
+    }
+    let e = |k: usize| (wg[k], wg[n + k], wg[2 * n + k], wg[3 * n + k]);
+    for k in 0..n {
+        let (a, b) = (xp[k].to_f64(), yp[k].to_f64());
+        let (e0, _, e2, e3) = e(k);
+        dxp[k] += T::from_f64((e0 + 2.0 * a * e2 + b * e3) / 9.0);
+    }
+    if let Some(dyp) = dyp {
+        for k in 0..n {
+            let (a, b) = (xp[k].to_f64(), yp[k].to_f64());
+            let (_, e1, e2, e3) = e(k);
+            dyp[k] += T::from_f64((e1 + 2.0 * b * e2 + a * e3) / 9.0);
+        }
+    }
+}
+
+/// Gradients (dx, dy) packed one after the other.
 fn backward<T: Real>(x: &[T], y: &[T], g: &[T], h: usize, w: usize) -> Vec<T> {
     let n = h * w;
     let mut out = vec![T::ZERO; 2 * x.len()];
@@ -189,41 +264,10 @@ fn backward<T: Real>(x: &[T], y: &[T], g: &[T], h: usize, w: usize) -> Vec<T> {
         .zip(dy.par_chunks_mut(n))
         .enumerate()
         .for_each_init(
-            // Per worker: the statistic maps, four window-gradient maps, two work planes.
-            || vec![0.0f64; 11 * n],
+            || vec![0.0f64; BACKWARD_SCRATCH * n],
             |buf, (pl, (dxp, dyp))| {
-                let (xp, yp, gp) = (&x[pl * n..][..n], &y[pl * n..][..n], &g[pl * n..][..n]);
-                let (m, rest) = buf.split_at_mut(5 * n);
-                let (wg, tmp) = rest.split_at_mut(4 * n);
-                plane_stats(xp, yp, h, w, m, tmp);
-                // Window gradients with respect to mx, my, Exx (= Eyy's), Exy.
-                for i in 0..n {
-                    let (mx, my) = (m[i], m[n + i]);
-                    let (a, b, c, d) = terms(mx, my, m[2 * n + i], m[3 * n + i], m[4 * n + i]);
-                    let idx = a * b / (c * d);
-                    let v = 0.5 - 0.5 * idx;
-                    let live = v > 0.0 && v < 1.0; // clamped: no gradient
-                    let up = if live { -0.5 * gp[i].to_f64() } else { 0.0 };
-                    let (da, db) = (b / (c * d), a / (c * d));
-                    let (dc, dd) = (-idx / c, -idx / d);
-                    wg[i] = up * (2.0 * my * (da - db) + 2.0 * mx * (dc - dd));
-                    wg[n + i] = up * (2.0 * mx * (da - db) + 2.0 * my * (dc - dd));
-                    wg[2 * n + i] = up * dd;
-                    wg[3 * n + i] = up * 2.0 * db;
-                }
-                // Back through the box: each map's adjoint, in place of the map.
-                let (plane, work) = tmp.split_at_mut(n);
-                for k in 0..4 {
-                    let map = &mut wg[k * n..][..n];
-                    box_sum_adjoint(map, plane, &mut work[..n], h, w);
-                    map.copy_from_slice(plane);
-                }
-                for k in 0..n {
-                    let (a, b) = (xp[k].to_f64(), yp[k].to_f64());
-                    let (e0, e1, e2, e3) = (wg[k], wg[n + k], wg[2 * n + k], wg[3 * n + k]);
-                    dxp[k] = T::from_f64((e0 + 2.0 * a * e2 + b * e3) / 9.0);
-                    dyp[k] = T::from_f64((e1 + 2.0 * b * e2 + a * e3) / 9.0);
-                }
+                let planes = (&x[pl * n..][..n], &y[pl * n..][..n], &g[pl * n..][..n]);
+                plane_backward(planes, 1.0, h, w, buf, dxp, Some(dyp));
             },
         );
     out

@@ -9,7 +9,8 @@ use super::eltwise::{dispatch, Kernel, Real};
 use candle_core::{CpuStorage, CustomOp3, DType, Layout, Result, Shape, Tensor};
 use rayon::prelude::*;
 
-/// Samples `src` (B, C, H, W) at `u`, `v` (B, N each): the result is (B, C, N).
+/// Samples `src` (B, C, H, W) at `u`, `v` (B, N each): the result is (B, C, N). Coordinates
+/// (B, 1, H', W') give (B, C, H', W'), the coordinates' own unit channel replaced by the source's.
 pub fn bilinear_sample(src: &Tensor, u: &Tensor, v: &Tensor) -> Result<Tensor> {
     super::note(|| super::OpCall::Sample {
         src: src.dims().to_vec(),
@@ -33,8 +34,26 @@ pub fn inside_mask(u: &Tensor, v: &Tensor, w: usize, h: usize) -> Result<Tensor>
     m.to_dtype(u.dtype())
 }
 
+/// The output shape for coordinates of shape `uv` (see `bilinear_sample`), if they have one.
+fn sampled_shape(c: usize, uv: &[usize]) -> Option<Vec<usize>> {
+    match *uv {
+        [b, n] => Some(vec![b, c, n]),
+        [b, 1, h, w] => Some(vec![b, c, h, w]),
+        _ => None,
+    }
+}
+
 /// Plain candle composition: four gathers weighted by the bilinear weights.
 pub fn bilinear_sample_plain(src: &Tensor, u: &Tensor, v: &Tensor) -> Result<Tensor> {
+    if u.rank() == 4 {
+        let (b, c) = (src.dim(0)?, src.dim(1)?);
+        let flat = |t: &Tensor| t.reshape((b, t.elem_count() / b.max(1)));
+        let out = bilinear_sample_plain(src, &flat(u)?, &flat(v)?)?;
+        return match sampled_shape(c, u.dims()) {
+            Some(dims) => out.reshape(dims),
+            None => candle_core::bail!("bilinear_sample: coordinates {:?}", u.dims()),
+        };
+    }
     let (b, c, h, w) = src.dims4()?;
     let n = u.dim(1)?;
     let u0 = u.detach().floor()?;
@@ -82,7 +101,7 @@ pub fn bilinear_sample_fast(src: &Tensor, u: &Tensor, v: &Tensor) -> Result<Tens
         && v.dtype() == src.dtype()
         && src.device().is_cpu()
         && src.rank() == 4
-        && u.rank() == 2
+        && sampled_shape(1, u.dims()).is_some()
         && u.dims() == v.dims()
         && u.dim(0)? == src.dim(0)?;
     if !ok {
@@ -241,13 +260,15 @@ impl CustomOp3 for SampleOp {
         l3: &Layout,
     ) -> Result<(CpuStorage, Shape)> {
         let (b, c, h, w) = l1.shape().dims4()?;
-        let n = l2.shape().dims2()?.1;
+        let n = l2.shape().elem_count() / b.max(1);
         let out = dispatch(
             self.name(),
             [(s1, l1), (s2, l2), (s3, l3)],
             &FwdKernel((b, c, h, w)),
         )?;
-        Ok((out, Shape::from((b, c, n))))
+        let dims = sampled_shape(c, l2.shape().dims()).expect("checked by bilinear_sample_fast");
+        debug_assert_eq!(dims.iter().product::<usize>(), b * c * n);
+        Ok((out, Shape::from(dims)))
     }
     fn bwd(
         &self,
@@ -262,15 +283,15 @@ impl CustomOp3 for SampleOp {
         let want_src = src.track_op();
         let packed = src.apply_op3_no_bwd(&uv, &g.contiguous()?, &SampleGrad(want_src))?;
         let (b, c, h, w) = dims;
-        let n = u.dim(1)?;
+        let n = u.elem_count() / b.max(1);
         let img = if want_src { b * c * h * w } else { 0 };
         let dsrc = if want_src {
             Some(packed.narrow(0, 0, img)?.reshape((b, c, h, w))?)
         } else {
             None
         };
-        let du = packed.narrow(0, img, b * n)?.reshape((b, n))?;
-        let dv = packed.narrow(0, img + b * n, b * n)?.reshape((b, n))?;
+        let du = packed.narrow(0, img, b * n)?.reshape(u.dims())?;
+        let dv = packed.narrow(0, img + b * n, b * n)?.reshape(v.dims())?;
         Ok((dsrc, Some(du), Some(dv)))
     }
 }
@@ -289,7 +310,8 @@ impl CustomOp3 for SampleGrad {
         l3: &Layout,
     ) -> Result<(CpuStorage, Shape)> {
         let dims = l1.shape().dims4()?;
-        let (_, b, n) = l2.shape().dims3()?;
+        let b = l2.shape().dims()[1];
+        let n = l2.shape().elem_count() / (2 * b.max(1));
         let out = dispatch(
             self.name(),
             [(s1, l1), (s2, l2), (s3, l3)],
@@ -384,6 +406,31 @@ mod tests {
                 for (k, (a, p)) in gf.iter().zip(&gp).enumerate() {
                     assert!(max_rel(a, p) < tol, "grad {k} {dtype:?} {b}x{c}x{h}x{w}");
                 }
+            }
+        }
+    }
+
+    /// (B, 1, H', W') coordinates give (B, C, H', W'): the (B, N) result reshaped, gradients too.
+    #[test]
+    fn image_shaped_coordinates_give_image_shaped_samples() {
+        let (b, c, h, w, (h2, w2)) = (2, 3, 6, 5, (3, 4));
+        let src = det(&[b, c, h, w], 6, -1.0, 1.0, DType::F64);
+        let (u, v) = coords(b, h2 * w2, w, h, 7, DType::F64);
+        let r = det(&[b, c, h2 * w2], 8, -1.0, 1.0, DType::F64);
+        let flat = grads(bilinear_sample_fast, &src, &u, &v, &r);
+        let img = |t: &Tensor, c: usize| t.reshape((b, c, h2, w2)).unwrap();
+        for f in [bilinear_sample_fast, bilinear_sample_plain] {
+            let y = f(&src, &img(&u, 1), &img(&v, 1)).unwrap();
+            assert_eq!(y.dims(), [b, c, h2, w2]);
+            let y0 = f(&src, &u, &v).unwrap();
+            assert_eq!(max_rel(&y.reshape((b, c, h2 * w2)).unwrap(), &y0), 0.0);
+            let g = grads(f, &src, &img(&u, 1), &img(&v, 1), &img(&r, c));
+            assert_eq!(g[1].dims(), [b, 1, h2, w2]);
+            for (k, (a, p)) in g.iter().zip(&flat).enumerate() {
+                assert!(
+                    max_rel(&a.reshape(p.dims()).unwrap(), p) < 1e-12,
+                    "grad {k}"
+                );
             }
         }
     }

@@ -100,10 +100,12 @@ impl MotionBatch {
 
 /// Where each target pixel lands in the source image.
 pub struct Reprojection {
-    /// Source pixel-index coordinates (column, row), (B, H*W).
+    /// Source pixel-index coordinates (column, row), shaped as the depth given (say (B, H*W) or
+    /// (B, 1, H, W)).
     pub u: Tensor,
     pub v: Tensor,
-    /// The point's z-depth in the source camera, (B, H*W): what the source depth sensor should read.
+    /// The point's z-depth in the source camera (same shape): what the source depth sensor should
+    /// read.
     pub depth: Tensor,
     /// 1 where the point is at least `MIN_SOURCE_DEPTH_M` in front of the source camera.
     pub in_front: Tensor,
@@ -112,7 +114,7 @@ pub struct Reprojection {
 /// Points closer than this to the source camera are not projected.
 pub const MIN_SOURCE_DEPTH_M: f64 = 0.05;
 
-/// Back-projects every target pixel with its depth `depth` (B, H*W) and projects it into the
+/// Back-projects every target pixel with its depth `depth` ((B, H*W) or (B, 1, H, W)) and projects it into the
 /// source camera, whose pose in the target frame is `source_in_target`.
 pub fn reproject(
     rays: &PixelRays,
@@ -120,24 +122,25 @@ pub fn reproject(
     source_in_target: &MotionBatch,
 ) -> Result<Reprojection> {
     let m = source_in_target;
-    let col = |t: &Tensor| t.unsqueeze(1);
-    let x = depth.broadcast_mul(&rays.rx)?;
-    let y = depth.broadcast_mul(&rays.ry)?;
-    // q = P - t, then p_s = R(dyaw)^T q.
-    let qx = x.broadcast_sub(&col(&m.dx)?)?;
-    let qz = depth.neg()?.broadcast_sub(&col(&m.dz)?)?;
-    let (c, s) = (col(&m.dyaw.cos()?)?, col(&m.dyaw.sin()?)?);
-    let xs = (qx.broadcast_mul(&c)? - qz.broadcast_mul(&s)?)?;
-    let zs = (qx.broadcast_mul(&s)? + qz.broadcast_mul(&c)?)?;
-    let ds = zs.neg()?;
+    let i = &rays.intr;
+    let cam = crate::ops::Pinhole {
+        fx: i.fx as f64,
+        fy: i.fy as f64,
+        cx: i.cx as f64,
+        cy: i.cy as f64,
+    };
+    let [u, v, ds] = crate::ops::reproject(
+        depth,
+        &rays.rx,
+        &rays.ry,
+        [&m.dx, &m.dz, &m.dyaw],
+        cam,
+        MIN_SOURCE_DEPTH_M,
+    )?;
     let in_front = ds
         .detach()
         .ge(MIN_SOURCE_DEPTH_M)?
         .to_dtype(depth.dtype())?;
-    let inv = ds.clamp(MIN_SOURCE_DEPTH_M, f64::INFINITY)?.recip()?;
-    let i = &rays.intr;
-    let u = (xs * &inv)?.affine(i.fx as f64, i.cx as f64 - 0.5)?;
-    let v = (y * &inv)?.affine(-(i.fy as f64), i.cy as f64 - 0.5)?;
     Ok(Reprojection {
         u,
         v,

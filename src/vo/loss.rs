@@ -136,8 +136,8 @@ fn pixel_error(
     point_depth: &Tensor,
     cfg: &LossConfig,
 ) -> Result<Tensor> {
-    // The L1 terms in one fused pass: RGB and edges averaged over their channels, depth against
-    // the point's depth in the source camera.
+    // One fused pass: the L1 terms (RGB and edges averaged over their channels, depth against
+    // the point's depth in the source camera) and the RGB channels' mean SSIM.
     let mut weights = vec![0.0; CUE_CHANNELS];
     for c in cues::RGB {
         weights[c] = cfg.rgb_l1 / cues::RGB.len() as f64;
@@ -150,16 +150,15 @@ fn pixel_error(
             weights[c] = cfg.edge / cues::EDGE.len() as f64;
         }
     }
-    let l1 = ops::CueL1 {
-        weights,
-        depth_channel: Some(cues::DEPTH.start),
+    let op = ops::PixelError {
+        l1: ops::CueL1 {
+            weights,
+            depth_channel: Some(cues::DEPTH.start),
+        },
+        ssim_weight: cfg.rgb_ssim,
+        ssim_channels: cues::RGB,
     };
-    let mut e = ops::cue_l1(src, tgt, point_depth, &l1)?;
-    if cfg.rgb_ssim != 0.0 {
-        let rgb = |t: &Tensor| t.narrow(1, cues::RGB.start, cues::RGB.len());
-        e = (e + (ssim_dissimilarity(&rgb(src)?, &rgb(tgt)?)?.mean_keepdim(1)? * cfg.rgb_ssim)?)?;
-    }
-    Ok(e)
+    ops::pixel_error(src, tgt, point_depth, &op)
 }
 
 /// One source frame of a target: its cue image and its pose in the target frame.
@@ -189,21 +188,22 @@ pub fn reprojection_loss(
     let (b, c, h, w) = tgt.dims4()?;
     assert_eq!(c, CUE_CHANNELS);
     let depth_t = tgt.narrow(1, cues::DEPTH.start, 1)?;
-    let depth_flat = depth_t.reshape((b, h * w))?;
     let pixel_ok = depth_t.ge(cfg.min_depth_m)?.to_dtype(tgt.dtype())?;
     let mut warped_errors = Vec::new();
     let mut valids = Vec::new();
     for s in sources {
-        let r = reproject(rays, &depth_flat, &s.pose_in_target)?;
-        let warped = ops::bilinear_sample(s.cues, &r.u, &r.v)?.reshape((b, c, h, w))?;
+        // Everything per pixel stays (B, 1, H, W) or (B, C, H, W): no reshapes in the graph,
+        // each of which would cost its own gradient pass on the way back.
+        let r = reproject(rays, &depth_t, &s.pose_in_target)?;
+        let warped = ops::bilinear_sample(s.cues, &r.u, &r.v)?;
         let inside = ops::inside_mask(&r.u, &r.v, w, h)?;
         let src_depth_ok = warped
             .narrow(1, cues::DEPTH.start, 1)?
             .detach()
             .ge(cfg.min_depth_m)?
             .to_dtype(tgt.dtype())?;
-        let valid = (inside.mul(&r.in_front)?.reshape((b, 1, h, w))? * src_depth_ok)?;
-        let e = pixel_error(&warped, tgt, &r.depth.reshape((b, 1, h, w))?, cfg)?;
+        let valid = (inside.mul(&r.in_front)? * src_depth_ok)?;
+        let e = pixel_error(&warped, tgt, &r.depth, cfg)?;
         warped_errors.push(e);
         valids.push(valid);
     }
