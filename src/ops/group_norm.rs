@@ -30,17 +30,33 @@ impl GnGeom {
     ) -> Option<GnGeom> {
         let (n, c, h, w) = x.dims4().ok()?;
         let affine_ok = gamma.dims() == [c] && beta.dims() == [c];
-        if groups == 0 || c % groups != 0 || !affine_ok || n * c * h * w == 0 {
+        if !affine_ok {
+            return None;
+        }
+        Self::from_dims((n, c, h * w), groups, eps, relu)
+    }
+    /// Sizes for (N, C, H*W) maps with per-channel affine parameters.
+    pub(super) fn from_dims(
+        (n, c, hw): (usize, usize, usize),
+        groups: usize,
+        eps: f64,
+        relu: bool,
+    ) -> Option<GnGeom> {
+        if groups == 0 || c % groups != 0 || n * c * hw == 0 {
             return None;
         }
         Some(GnGeom {
             n,
             c,
             groups,
-            hw: h * w,
+            hw,
             eps,
             relu,
         })
+    }
+    /// Channels.
+    pub(super) fn channels(&self) -> usize {
+        self.c
     }
     /// Channels per group.
     fn cpg(&self) -> usize {
@@ -228,7 +244,7 @@ fn backward<T: Real>(g: &GnGeom, gamma: &[f64], x: &[T], y: &[T], dy: &[T]) -> V
 }
 
 /// group_norm(x, gamma, beta) as a custom op whose backward is one more fast op.
-struct GroupNormOp(GnGeom);
+pub(super) struct GroupNormOp(pub(super) GnGeom);
 /// (x, y, dy) -> [dx | dgamma | dbeta]; gamma rides along in f64. No backward of its own.
 struct GroupNormBwd {
     g: GnGeom,

@@ -4,6 +4,7 @@
 mod conv2d;
 #[cfg(test)]
 mod conv2d_tests;
+mod conv_norm;
 mod conv_pairs;
 mod conv_taps;
 mod cue_l1;
@@ -275,6 +276,44 @@ pub fn conv2d_fast(x: &Tensor, w: &Tensor, stride: usize, padding: usize) -> Res
         }
         _ => conv2d_plain(x, w, stride, padding),
     }
+}
+
+/// `group_norm(conv2d(x, w, stride, padding), groups, gamma, beta, eps, relu)`: with the switch
+/// on, one fused op (see `conv_norm`: the convolution's output is not a graph node, which saves
+/// its gradient's zero-fill and add in candle's backward), else the two plain ops.
+pub fn conv2d_group_norm(
+    x: &Tensor,
+    w: &Tensor,
+    (stride, padding): (usize, usize),
+    (groups, gamma, beta): (usize, &Tensor, &Tensor),
+    eps: f64,
+    relu: bool,
+) -> Result<Tensor> {
+    note(|| OpCall::Conv2d {
+        x: x.dims().to_vec(),
+        w: w.dims().to_vec(),
+        stride,
+        pad: padding,
+    });
+    let y = if fast_ops() {
+        let affine = (groups, gamma, beta);
+        match conv_norm::fast(x, w, (stride, padding), affine, eps, relu)? {
+            Some(y) => y,
+            None => {
+                let c = conv2d_fast(x, w, stride, padding)?;
+                group_norm_fast(&c, groups, gamma, beta, eps, relu)?
+            }
+        }
+    } else {
+        let c = conv2d_plain(x, w, stride, padding)?;
+        group_norm_plain(&c, groups, gamma, beta, eps, relu)?
+    };
+    note(|| OpCall::GroupNorm {
+        x: y.dims().to_vec(),
+        groups,
+        relu,
+    });
+    Ok(y)
 }
 
 /// Group normalisation of `x` (N, C, H, W) over `groups` groups of C/groups channels, with

@@ -154,6 +154,9 @@ impl Conv {
     }
 }
 
+/// Group norm's epsilon (torch's default).
+const GN_EPS: f64 = 1e-5;
+
 struct Norm {
     gamma: Tensor,
     beta: Tensor,
@@ -170,7 +173,22 @@ impl Norm {
         })
     }
     fn forward(&self, x: &Tensor, relu: bool) -> Result<Tensor> {
-        ops::group_norm(x, self.groups, &self.gamma, &self.beta, 1e-5, relu)
+        ops::group_norm(x, self.groups, &self.gamma, &self.beta, GN_EPS, relu)
+    }
+}
+
+/// norm(conv(x)) (+ relu), as one op where the convolution has no bias.
+fn conv_norm(c: &Conv, n: &Norm, x: &Tensor, relu: bool) -> Result<Tensor> {
+    match &c.b {
+        None => ops::conv2d_group_norm(
+            x,
+            &c.w,
+            (c.stride, c.pad),
+            (n.groups, &n.gamma, &n.beta),
+            GN_EPS,
+            relu,
+        ),
+        Some(_) => n.forward(&c.forward(x)?, relu),
     }
 }
 
@@ -201,10 +219,10 @@ impl Block {
         })
     }
     fn forward(&self, x: &Tensor) -> Result<Tensor> {
-        let y = self.n1.forward(&self.c1.forward(x)?, true)?;
-        let y = self.n2.forward(&self.c2.forward(&y)?, false)?;
+        let y = conv_norm(&self.c1, &self.n1, x, true)?;
+        let y = conv_norm(&self.c2, &self.n2, &y, false)?;
         let skip = match &self.down {
-            Some((c, n)) => n.forward(&c.forward(x)?, false)?,
+            Some((c, n)) => conv_norm(c, n, x, false)?,
             None => x.clone(),
         };
         ops::add_relu(&y, &skip)
@@ -310,7 +328,7 @@ impl CpNet {
 
     /// `x` is (B, 2 * input channels, H, W): frame A's cues then frame B's.
     pub fn forward(&self, x: &Tensor) -> Result<PoseOutput> {
-        let y = self.stem_norm.forward(&self.stem.forward(x)?, true)?;
+        let y = conv_norm(&self.stem, &self.stem_norm, x, true)?;
         let mut y = ops::max_pool2d(&y, 3, 2, 1)?;
         for b in &self.blocks {
             y = b.forward(&y)?;
