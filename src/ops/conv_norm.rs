@@ -40,13 +40,12 @@ pub(super) fn fast(
         _ => None,
     };
     let Some(cg) = geom else { return Ok(None) };
-    let affine_ok = gamma.dims() == [cg.o] && beta.dims() == [cg.o];
+    if gamma.dims() != [cg.o] || beta.dims() != [cg.o] {
+        return Ok(None);
+    }
     let Some(ng) = GnGeom::from_dims((cg.n, cg.o, cg.oh * cg.ow), groups, eps, relu) else {
         return Ok(None);
     };
-    if !affine_ok {
-        return Ok(None);
-    }
     let op = ConvNormOp {
         conv: Conv2dOp(cg),
         norm: GroupNormOp(ng),

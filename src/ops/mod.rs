@@ -119,9 +119,10 @@ pub fn pixel_error(
     }
 }
 
-/// Every target pixel of `depth` (B, N) with rays `rx`, `ry` (1, N) moved by the planar motion
-/// (dx, dz, dyaw), each (B,), into the source camera: (u, v, source depth), (B, N) each; the
-/// projection's divisor is clamped below at `min_depth` (see `reproject_fast`).
+/// Every target pixel of `depth` ((B, N) or (B, 1, H, W), N pixels per image) with rays `rx`,
+/// `ry` (1, N) moved by the planar motion (dx, dz, dyaw), each (B,), into the source camera:
+/// (u, v, source depth), each shaped as `depth`; the projection's divisor is clamped below at
+/// `min_depth` (see the `reproject` module).
 pub fn reproject(
     depth: &Tensor,
     rx: &Tensor,

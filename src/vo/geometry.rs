@@ -114,8 +114,8 @@ pub struct Reprojection {
 /// Points closer than this to the source camera are not projected.
 pub const MIN_SOURCE_DEPTH_M: f64 = 0.05;
 
-/// Back-projects every target pixel with its depth `depth` ((B, H*W) or (B, 1, H, W)) and projects it into the
-/// source camera, whose pose in the target frame is `source_in_target`.
+/// Back-projects every target pixel with its depth `depth` ((B, H*W) or (B, 1, H, W)) and
+/// projects it into the source camera, whose pose in the target frame is `source_in_target`.
 pub fn reproject(
     rays: &PixelRays,
     depth: &Tensor,
