@@ -1,5 +1,6 @@
 //! Every run config under `configs/` (walked, however many there are) parses, resolves its
-//! `base` chain and round-trips; the shipped weights' full configs under `assets/vo/` still load.
+//! `base` chain and round-trips: VO configs everywhere but `configs/policy/`, which holds the
+//! navigation policy's; the shipped weights' full configs under `assets/` still load.
 
 use std::path::{Path, PathBuf};
 use uvonav::vo::config::{Supervision, VoConfig};
@@ -7,6 +8,9 @@ use uvonav::vo::config::{Supervision, VoConfig};
 fn tomls(dir: &Path, name: &str, out: &mut Vec<PathBuf>) {
     for e in std::fs::read_dir(dir).unwrap() {
         let p = e.unwrap().path();
+        if p.is_dir() && p == root().join("configs/policy") {
+            continue;
+        }
         if p.is_dir() {
             tomls(&p, name, out);
         } else if p.extension().is_some_and(|x| x == "toml")
@@ -71,4 +75,41 @@ fn shipped_weights_configs_load() {
     for p in &paths {
         VoConfig::load(p).unwrap_or_else(|e| panic!("{e:#}"));
     }
+}
+
+/// The policy configs: every file parses and validates, round-trips, and names the goal sensor
+/// (only the GPS+compass oracle exists yet: its files say "oracle").
+#[test]
+fn every_policy_config_loads_and_round_trips() {
+    use uvonav::policy::config::{GoalSensor, TrainPolicyConfig};
+    let dir = root().join("configs/policy");
+    let mut n = 0;
+    for e in std::fs::read_dir(&dir).unwrap() {
+        let p = e.unwrap().path();
+        let c = TrainPolicyConfig::load(&p).unwrap_or_else(|e| panic!("{e:#}"));
+        let again: TrainPolicyConfig = toml::from_str(&c.to_toml()).unwrap();
+        assert_eq!(c, again, "{}", p.display());
+        let name = p.file_name().unwrap().to_string_lossy().to_string();
+        if c.train.goal_sensor == GoalSensor::GpsCompass {
+            assert!(
+                name.contains("oracle") || name == "paper.toml",
+                "{name}: a GPS+compass run must say it is the oracle"
+            );
+        }
+        n += 1;
+    }
+    assert!(
+        n >= 2,
+        "configs/policy holds paper.toml and oracle-cpu.toml"
+    );
+    let paper = TrainPolicyConfig::load(&dir.join("paper.toml")).unwrap();
+    assert_eq!(
+        (
+            paper.net.depth_width,
+            paper.net.depth_height,
+            paper.net.encoder_width,
+            paper.net.hidden
+        ),
+        (341, 192, 32, 512)
+    );
 }

@@ -6,7 +6,8 @@ use crate::eval::{
     evaluate, Agent, Denoise, EpisodeSet, EvalSettings, ExpertAgent, NoiseSpec, RunOptions,
     Sensors, Summary,
 };
-use anyhow::{bail, Context, Result};
+use crate::policy::agent::PolicyAgent;
+use anyhow::{Context, Result};
 use clap::Parser;
 use sim::env::EnvConfig;
 pub(super) use sim::scene::apartment::Split;
@@ -67,18 +68,32 @@ pub struct Args {
     out: Option<PathBuf>,
 }
 
-fn make_agent(spec: &str) -> Result<Box<dyn Agent>> {
+/// The shipped GPS+compass oracle's weights folder.
+pub const ORACLE_WEIGHTS: &str = "assets/policy/oracle-cpu";
+
+fn make_agent(spec: &str, deterministic: bool) -> Result<Box<dyn Agent>> {
     match spec {
         "expert" => Ok(Box::new(ExpertAgent::default())),
-        other => bail!(
-            "--agent {other}: only `expert` can be evaluated yet (the GPS+compass oracle and trained \
-             policies come with `uvonav train-policy`, which is not written yet)"
-        ),
+        "oracle" => {
+            let dir =
+                crate::paths::existing(std::path::Path::new(ORACLE_WEIGHTS), "oracle weights")?;
+            Ok(Box::new(PolicyAgent::load(&dir, "oracle", deterministic)?))
+        }
+        folder => {
+            let dir = crate::paths::existing(std::path::Path::new(folder), "policy weights folder")
+                .with_context(|| format!("--agent {folder}: not `expert`, `oracle` or a folder"))?;
+            let name = match crate::policy::config::PolicyMeta::load(&dir.join("policy.json"))?
+                .goal_sensor
+            {
+                crate::policy::config::GoalSensor::GpsCompass => "oracle",
+            };
+            Ok(Box::new(PolicyAgent::load(&dir, name, deterministic)?))
+        }
     }
 }
 
 pub fn run(a: Args) -> Result<()> {
-    let mut agent = make_agent(&a.agent)?;
+    let mut agent = make_agent(&a.agent, a.deterministic)?;
     let sensors = Sensors::new(a.noise, a.denoise)?;
     let split = Split::from(a.split);
     let (set, source, label) = episode_set(

@@ -10,6 +10,7 @@ mod export_vo;
 mod gen_dataset;
 mod render;
 mod scene;
+mod train_policy;
 mod train_vo;
 mod vo_teacher;
 
@@ -44,6 +45,11 @@ enum Command {
     Scene(scene::Args),
     /// Stage I: train the visual odometry (CP-Net) without pose labels, from a TOML config.
     TrainVo(train_vo::Args),
+    /// Navigation: train a policy from a TOML config (imitation of the expert, then PPO);
+    /// resumes a run found in its folder.
+    TrainPolicy(train_policy::Args),
+    /// Navigation: a train-policy run as a compact folder to ship (f16 weights, config, curves).
+    ExportPolicy(train_policy::ExportArgs),
     /// Navigation: an agent over PointNav episodes; success rate, SPL, SoftSPL, pictures.
     Eval(eval::Args),
     /// Stage I: per-step errors, drift, TUM trajectories and a picture of trained VO weights.
@@ -65,6 +71,8 @@ pub fn run() -> Result<()> {
         Command::Dataset(a) => dataset::run(a),
         Command::Scene(a) => scene::run(a),
         Command::TrainVo(a) => train_vo::run(a),
+        Command::TrainPolicy(a) => train_policy::run(a),
+        Command::ExportPolicy(a) => train_policy::export(a),
         Command::Eval(a) => eval::run(a),
         Command::EvalVo(a) => eval_vo::run(a),
         Command::ExportVo(a) => export_vo::run(a),

@@ -35,10 +35,30 @@ pub fn lstm_sequence_plain(
     (h0, c0): (&Tensor, &Tensor),
     w_hh: &Tensor,
 ) -> Result<(Tensor, Tensor)> {
-    let (t, _, _) = seq_dims(xproj, w_hh, h0, c0)?;
+    lstm_sequence_plain_masked(xproj, (h0, c0), w_hh, None)
+}
+
+/// [`lstm_sequence_plain`] with the state reset to zero where `keep[k * B + r]` is false (row r
+/// before step k).
+pub fn lstm_sequence_plain_masked(
+    xproj: &Tensor,
+    (h0, c0): (&Tensor, &Tensor),
+    w_hh: &Tensor,
+    keep: Option<&[bool]>,
+) -> Result<(Tensor, Tensor)> {
+    let (t, b, _) = seq_dims(xproj, w_hh, h0, c0)?;
+    check_keep(keep, t, b)?;
     let (mut h, mut c) = (h0.clone(), c0.clone());
     let (mut hs, mut cs) = (Vec::with_capacity(t), Vec::with_capacity(t));
     for k in 0..t {
+        if let Some(m) = keep {
+            let row: Vec<f64> = m[k * b..(k + 1) * b]
+                .iter()
+                .map(|&x| x as u8 as f64)
+                .collect();
+            let mask = Tensor::from_vec(row, (b, 1), h.device())?.to_dtype(h.dtype())?;
+            (h, c) = (h.broadcast_mul(&mask)?, c.broadcast_mul(&mask)?);
+        }
         let gates = (xproj.get(k)? + h.matmul(&w_hh.t()?)?)?;
         (h, c) = lstm_pointwise_plain(&gates, &c)?;
         hs.push(h.clone());
@@ -55,20 +75,45 @@ pub fn lstm_sequence_fast(
     (h0, c0): (&Tensor, &Tensor),
     w_hh: &Tensor,
 ) -> Result<(Tensor, Tensor)> {
-    let (_, _, h) = seq_dims(xproj, w_hh, h0, c0)?;
+    lstm_sequence_fast_masked(xproj, (h0, c0), w_hh, None)
+}
+
+fn check_keep(keep: Option<&[bool]>, t: usize, b: usize) -> Result<()> {
+    match keep {
+        Some(m) if m.len() != t * b => {
+            bail!(
+                "lstm sequence: reset mask of {} entries for T x B = {t} x {b}",
+                m.len()
+            )
+        }
+        _ => Ok(()),
+    }
+}
+
+/// [`lstm_sequence_fast`] with the state reset to zero where `keep[k * B + r]` is false (row r
+/// before step k): still one op when episodes end inside the sequence.
+pub fn lstm_sequence_fast_masked(
+    xproj: &Tensor,
+    (h0, c0): (&Tensor, &Tensor),
+    w_hh: &Tensor,
+    keep: Option<&[bool]>,
+) -> Result<(Tensor, Tensor)> {
+    let (t, b, h) = seq_dims(xproj, w_hh, h0, c0)?;
+    check_keep(keep, t, b)?;
     if !fast_ok(&[xproj, w_hh, h0, c0]) {
-        return lstm_sequence_plain(xproj, (h0, c0), w_hh);
+        return lstm_sequence_plain_masked(xproj, (h0, c0), w_hh, keep);
     }
     let state0 = Tensor::cat(&[h0, c0], 1)?;
+    let keep = keep.filter(|m| m.iter().any(|&x| !x)).map(|m| m.to_vec());
     let out = xproj
         .contiguous()?
-        .apply_op3(&w_hh.contiguous()?, &state0, Sequence)?;
+        .apply_op3(&w_hh.contiguous()?, &state0, Sequence(keep))?;
     Ok((out.narrow(2, 0, h)?, out.narrow(2, h, h)?))
 }
 
 /// (xproj (T, B, 4H), w_hh (4H, H), [h0 | c0] (B, 2H)) -> (T, B, 7H): per step and row
 /// [h | c | the four gates' activations | tanh(c)], the last five kept for the backward.
-struct Sequence;
+struct Sequence(Option<Vec<bool>>);
 
 impl CustomOp3 for Sequence {
     fn name(&self) -> &'static str {
@@ -85,7 +130,7 @@ impl CustomOp3 for Sequence {
     ) -> Result<(CpuStorage, Shape)> {
         let (t, b, _) = l1.shape().dims3()?;
         let (_, h) = l2.shape().dims2()?;
-        let k = SequenceFwd((t, b, h));
+        let k = SequenceFwd((t, b, h), self.0.clone());
         let out = dispatch(self.name(), [(s1, l1), (s2, l2), (s3, l3)], &k)?;
         Ok((out, Shape::from((t, b, SEQ_ROW * h))))
     }
@@ -105,6 +150,7 @@ impl CustomOp3 for Sequence {
                 .flatten_all()?
                 .to_vec1::<f64>()?,
             dims: (t, b, h),
+            keep: self.0.clone(),
         };
         let packed = res.apply_op3_no_bwd(&grad.contiguous()?, w_hh, &op)?;
         let n_x = t * b * 4 * h;

@@ -89,21 +89,7 @@ type Seq = fn(&Tensor, (&Tensor, &Tensor), &Tensor) -> Result<(Tensor, Tensor)>;
 /// hs, cs and the gradients of sum(hs * r1) + sum(c_T * r2) with respect to xproj, w_hh,
 /// h0 and c0.
 fn run_seq(f: Seq, t: usize, b: usize, h: usize, dtype: DType) -> Result<[Tensor; 6]> {
-    let xp = Var::from_tensor(&(det(&[t, b, 4 * h], 51, dtype)? * 2.0)?)?;
-    let w = Var::from_tensor(&(det(&[4 * h, h], 52, dtype)? * 0.7)?)?;
-    let h0 = Var::from_tensor(&det(&[b, h], 53, dtype)?)?;
-    let c0 = Var::from_tensor(&det(&[b, h], 54, dtype)?)?;
-    let (hs, cs) = f(
-        xp.as_tensor(),
-        (h0.as_tensor(), c0.as_tensor()),
-        w.as_tensor(),
-    )?;
-    let r1 = det(&[t, b, h], 55, dtype)?;
-    let r2 = det(&[b, h], 56, dtype)?;
-    let loss = ((&hs * &r1)?.sum_all()? + (cs.get(t - 1)? * &r2)?.sum_all()?)?;
-    let g = loss.backward()?;
-    let get = |v: &Var| g.get(v.as_tensor()).unwrap().clone();
-    Ok([hs, cs, get(&xp), get(&w), get(&h0), get(&c0)])
+    run_seq_with(&f, t, b, h, dtype)
 }
 
 /// The fused sequence against step-by-step plain candle: one step, batch 1, odd sizes.
@@ -212,5 +198,97 @@ fn cell_follows_torch_lstm_cell() {
             assert!((cn[r][j] - c).abs() < 1e-12);
             assert!((hn[r][j] - og * c.tanh()).abs() < 1e-12);
         }
+    }
+}
+
+/// The fused sequence with resets inside it (a row's state zeroed before some steps, also the
+/// first) against step-by-step plain candle, outputs and every gradient.
+#[test]
+fn fused_sequence_with_resets_matches_plain_candle() {
+    use super::{lstm_sequence_fast_masked, lstm_sequence_plain_masked};
+    let (t, b, h) = (5, 3, 6);
+    let mut keep = vec![true; t * b];
+    keep[0] = false; // row 0 before step 0
+    keep[2 * b + 1] = false; // row 1 before step 2
+    keep[4 * b + 1] = false; // and again before step 4
+    keep[3 * b + 2] = false; // row 2 before step 3
+    for (dtype, tol) in [(DType::F64, 1e-11), (DType::F32, 2e-5)] {
+        let m = keep.clone();
+        let fast = run_seq_with(
+            &move |x, s, w| lstm_sequence_fast_masked(x, s, w, Some(&m)),
+            t,
+            b,
+            h,
+            dtype,
+        )
+        .unwrap();
+        let m = keep.clone();
+        let plain = run_seq_with(
+            &move |x, s, w| lstm_sequence_plain_masked(x, s, w, Some(&m)),
+            t,
+            b,
+            h,
+            dtype,
+        )
+        .unwrap();
+        let unmasked = run_seq(lstm_sequence_plain, t, b, h, dtype).unwrap();
+        for (k, (a, p)) in fast.iter().zip(&plain).enumerate() {
+            let e = rel_err(a, p).unwrap();
+            assert!(e < tol, "{dtype:?} output {k}: rel err {e}");
+        }
+        // The resets change the result (the mask is not ignored).
+        assert!(rel_err(&fast[0], &unmasked[0]).unwrap() > 1e-3);
+    }
+}
+
+type SeqFn<'a> = dyn Fn(&Tensor, (&Tensor, &Tensor), &Tensor) -> Result<(Tensor, Tensor)> + 'a;
+
+/// [`run_seq`] for any sequence function (closures included).
+fn run_seq_with(f: &SeqFn, t: usize, b: usize, h: usize, dtype: DType) -> Result<[Tensor; 6]> {
+    let xp = Var::from_tensor(&(det(&[t, b, 4 * h], 51, dtype)? * 2.0)?)?;
+    let w = Var::from_tensor(&(det(&[4 * h, h], 52, dtype)? * 0.7)?)?;
+    let h0 = Var::from_tensor(&det(&[b, h], 53, dtype)?)?;
+    let c0 = Var::from_tensor(&det(&[b, h], 54, dtype)?)?;
+    let (hs, cs) = f(
+        xp.as_tensor(),
+        (h0.as_tensor(), c0.as_tensor()),
+        w.as_tensor(),
+    )?;
+    let r1 = det(&[t, b, h], 55, dtype)?;
+    let r2 = det(&[b, h], 56, dtype)?;
+    let loss = ((&hs * &r1)?.sum_all()? + (cs.get(t - 1)? * &r2)?.sum_all()?)?;
+    let g = loss.backward()?;
+    let get = |v: &Var| g.get(v.as_tensor()).unwrap().clone();
+    Ok([hs, cs, get(&xp), get(&w), get(&h0), get(&c0)])
+}
+
+/// At the policy's hidden size (512) the per-step products split their columns over two threads:
+/// still the same as plain candle, resets included.
+#[test]
+fn fused_sequence_at_the_policys_size_matches_plain_candle() {
+    use super::{lstm_sequence_fast_masked, lstm_sequence_plain_masked};
+    let (t, b, h) = (3, 2, 512);
+    let mut keep = vec![true; t * b];
+    keep[b + 1] = false;
+    let m = keep.clone();
+    let fast = run_seq_with(
+        &move |x, s, w| lstm_sequence_fast_masked(x, s, w, Some(&m)),
+        t,
+        b,
+        h,
+        DType::F32,
+    )
+    .unwrap();
+    let plain = run_seq_with(
+        &move |x, s, w| lstm_sequence_plain_masked(x, s, w, Some(&keep)),
+        t,
+        b,
+        h,
+        DType::F32,
+    )
+    .unwrap();
+    for (k, (a, p)) in fast.iter().zip(&plain).enumerate() {
+        let e = rel_err(a, p).unwrap();
+        assert!(e < 1e-4, "output {k}: rel err {e}");
     }
 }

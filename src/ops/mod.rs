@@ -40,7 +40,9 @@ pub use conv2d::{
 pub use cue_l1::{cue_l1_fast, cue_l1_plain, CueL1};
 pub use eltwise::{op_times, set_op_timing};
 pub use lstm::{lstm_pointwise_fast, lstm_pointwise_plain};
-pub use lstm_sequence::{lstm_sequence_fast, lstm_sequence_plain};
+pub use lstm_sequence::{
+    lstm_sequence_fast, lstm_sequence_fast_masked, lstm_sequence_plain, lstm_sequence_plain_masked,
+};
 pub use pixel_error::{pixel_error_fast, pixel_error_plain, PixelError};
 pub use reproject::{reproject_fast, reproject_plain, Pinhole};
 pub use runtime::{
@@ -387,6 +389,19 @@ pub fn lstm_sequence(
     w_hh: &Tensor,
     bias: &Tensor,
 ) -> Result<(Tensor, Tensor)> {
+    lstm_sequence_masked(xs, (h0, c0), w_ih, w_hh, bias, None)
+}
+
+/// [`lstm_sequence`] with the state reset to zero where `keep[k * B + r]` is false (row r before
+/// step k, e.g. where an episode starts inside a rollout).
+pub fn lstm_sequence_masked(
+    xs: &Tensor,
+    (h0, c0): (&Tensor, &Tensor),
+    w_ih: &Tensor,
+    w_hh: &Tensor,
+    bias: &Tensor,
+    keep: Option<&[bool]>,
+) -> Result<(Tensor, Tensor)> {
     let (t, b, i) = xs.dims3()?;
     let xproj = xs
         .reshape((t * b, i))?
@@ -394,8 +409,8 @@ pub fn lstm_sequence(
         .broadcast_add(bias)?;
     let xproj = xproj.reshape((t, b, xproj.dim(1)?))?;
     if fast_ops() {
-        lstm_sequence_fast(&xproj, (h0, c0), w_hh)
+        lstm_sequence_fast_masked(&xproj, (h0, c0), w_hh, keep)
     } else {
-        lstm_sequence_plain(&xproj, (h0, c0), w_hh)
+        lstm_sequence_plain_masked(&xproj, (h0, c0), w_hh, keep)
     }
 }

@@ -1,7 +1,11 @@
 //! Stage II's recurrent navigation policy (paper section III-B; habitat-baselines' PointNav
 //! ResNet policy): a depth encoder, the goal and the previous action embedded, a 2-layer LSTM,
-//! an actor over the four actions and a critic. PPO and its runner are not written yet.
+//! an actor over the four actions and a critic ([`net`]); its inputs ([`obs`]); its run config
+//! and saved facts ([`config`]); the evaluated agent around trained weights ([`agent`]).
 
+pub mod agent;
+pub mod config;
 pub mod net;
+pub mod obs;
 
 pub use net::{PolicyConfig, PolicyInput, PolicyNet, PolicyOutput, RecurrentState};

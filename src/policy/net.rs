@@ -55,7 +55,7 @@ impl Default for PolicyConfig {
 /// Actions the actor chooses from (Stop, MoveForward, TurnLeft, TurnRight).
 pub const ACTIONS: usize = 4;
 /// The previous-action embedding has one more entry: "no action yet" at an episode's start.
-const NO_ACTION: u32 = ACTIONS as u32;
+pub const NO_ACTION: u32 = ACTIONS as u32;
 
 /// One batch of T x B observations.
 pub struct PolicyInput<'a> {
@@ -79,6 +79,27 @@ pub struct RecurrentState {
 }
 
 impl RecurrentState {
+    /// The same function applied to every layer's h and c.
+    pub fn map(&self, f: impl Fn(&Tensor) -> Result<Tensor>) -> Result<Self> {
+        Ok(Self {
+            h: self.h.iter().map(&f).collect::<Result<_>>()?,
+            c: self.c.iter().map(&f).collect::<Result<_>>()?,
+        })
+    }
+
+    /// The rows (environments) `idx` (u32) only.
+    pub fn select(&self, idx: &Tensor) -> Result<Self> {
+        self.map(|t| t.index_select(idx, 0))
+    }
+
+    /// The state cut from the graph (a rollout's carried state is not backpropagated through).
+    pub fn detach(&self) -> Self {
+        Self {
+            h: self.h.iter().map(|t| t.detach()).collect(),
+            c: self.c.iter().map(|t| t.detach()).collect(),
+        }
+    }
+
     pub fn zeros(cfg: &PolicyConfig, batch: usize, dev: &Device) -> Result<Self> {
         let z = Tensor::zeros((batch, cfg.hidden), DType::F32, dev)?;
         Ok(Self {
@@ -191,41 +212,30 @@ impl PolicyNet {
             feats.push(a.clone());
         }
         let mut seq = Tensor::cat(&feats, D::Minus1)?.reshape((t, b, ()))?;
-        let keep = (1.0 - x.resets)?; // (T, B)
-                                      // Whole-sequence op when no episode starts inside the rollout; else step by step.
-        let inner_reset = t > 1 && keep.narrow(0, 1, t - 1)?.min_all()?.to_scalar::<f32>()? < 1.0;
+        // Row b's state is zeroed before step t where resets[t][b] is 1 (an episode starts):
+        // one whole-sequence op per layer, resets inside the rollout included.
+        let keep: Vec<bool> = x
+            .resets
+            .flatten_all()?
+            .to_vec1::<f32>()?
+            .iter()
+            .map(|&r| r < 0.5)
+            .collect();
         let mut out_state = RecurrentState {
             h: vec![],
             c: vec![],
         };
         for (l, layer) in self.lstm.iter().enumerate() {
-            let run = |xs: &Tensor, h: &Tensor, c: &Tensor| {
-                ops::lstm_sequence(xs, (h, c), &layer.w_ih, &layer.w_hh, &layer.bias)
-            };
-            let mask0 = keep.get(0)?.unsqueeze(1)?;
-            let (h0, c0) = (
-                state.h[l].broadcast_mul(&mask0)?,
-                state.c[l].broadcast_mul(&mask0)?,
-            );
-            let (hs, h_last, c_last) = if !inner_reset {
-                let (hs, cs) = run(&seq, &h0, &c0)?;
-                (hs.clone(), hs.get(t - 1)?, cs.get(t - 1)?)
-            } else {
-                let (mut h, mut c) = (h0, c0);
-                let mut hs = Vec::with_capacity(t);
-                for k in 0..t {
-                    if k > 0 {
-                        let m = keep.get(k)?.unsqueeze(1)?;
-                        (h, c) = (h.broadcast_mul(&m)?, c.broadcast_mul(&m)?);
-                    }
-                    let (hk, ck) = run(&seq.narrow(0, k, 1)?, &h, &c)?;
-                    (h, c) = (hk.get(0)?, ck.get(0)?);
-                    hs.push(h.clone());
-                }
-                (Tensor::stack(&hs, 0)?, h, c)
-            };
-            out_state.h.push(h_last);
-            out_state.c.push(c_last);
+            let (hs, cs) = ops::lstm_sequence_masked(
+                &seq,
+                (&state.h[l], &state.c[l]),
+                &layer.w_ih,
+                &layer.w_hh,
+                &layer.bias,
+                Some(&keep),
+            )?;
+            out_state.h.push(hs.get(t - 1)?);
+            out_state.c.push(cs.get(t - 1)?);
             seq = hs;
         }
         let logits = self.actor.forward(&seq)?;

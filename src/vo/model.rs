@@ -4,7 +4,7 @@
 use super::config::VoConfig;
 use super::net::{CpNet, NetConfig};
 use crate::nn::init::SeededVarMap;
-use anyhow::{bail, Context, Result};
+use anyhow::{bail, Result};
 use candle_core::{DType, Device};
 use candle_nn::{VarBuilder, VarMap};
 use std::path::{Path, PathBuf};
@@ -23,51 +23,11 @@ pub fn build_net(cfg: &NetConfig, seed: u64, dev: &Device) -> Result<(VarMap, Cp
 /// network built from `cfg`.
 pub fn load_net(cfg: &NetConfig, weights: &Path, dev: &Device) -> Result<(VarMap, CpNet)> {
     let (vm, net) = build_net(cfg, 0, dev)?;
-    let ctx = || format!("loading VO weights {}", weights.display());
-    let file = candle_core::safetensors::load(weights, dev).with_context(ctx)?;
-    let vars = vm.data().lock().expect("var map lock");
-    let mut names: Vec<&String> = vars.keys().collect();
-    names.sort();
-    for name in names {
-        let t = file.get(name).with_context(|| {
-            format!("{}: no tensor '{name}' (another config's weights?)", ctx())
-        })?;
-        let var = &vars[name];
-        if t.dims() != var.dims() {
-            bail!(
-                "{}: '{name}' is {:?}, the config's network wants {:?} (another config's weights?)",
-                ctx(),
-                t.dims(),
-                var.dims()
-            );
-        }
-        var.set(&t.to_dtype(var.dtype())?)?;
-    }
-    drop(vars);
+    crate::nn::io::load_into(&vm, weights, "VO weights", dev)?;
     Ok((vm, net))
 }
 
-/// The parameters by name, for an optimiser (the map's order; optimisers sort if they need to).
-pub fn named_vars(vm: &VarMap) -> Vec<(String, candle_core::Var)> {
-    vm.data()
-        .lock()
-        .expect("var map lock")
-        .iter()
-        .map(|(k, v)| (k.clone(), v.clone()))
-        .collect()
-}
-
-/// Writes the network's parameters as f16 safetensors: half the size of training's f32
-/// checkpoints, for the weights shipped under `assets/` (`load_net` reads both).
-pub fn save_f16(vm: &VarMap, path: &Path) -> Result<()> {
-    let vars = vm.data().lock().expect("var map lock");
-    let mut map = std::collections::HashMap::new();
-    for (name, var) in vars.iter() {
-        map.insert(name.clone(), var.as_tensor().to_dtype(DType::F16)?);
-    }
-    candle_core::safetensors::save(&map, path)
-        .with_context(|| format!("writing {}", path.display()))
-}
+pub use crate::nn::io::{named_vars, save_f16};
 
 /// Facts about trained weights that evaluation needs: the frame size and field of view
 /// (`meta.json` beside the weights).

@@ -29,6 +29,8 @@ pub struct Optimizer {
     /// Per parameter, the factor on the step's learning rate (1 unless `scale_lr` set it).
     lr_scale: Vec<f64>,
     pub steps: u64,
+    /// The denominator's epsilon (PyTorch's default 1e-8; habitat's DD-PPO sets Adam's to 1e-5).
+    pub eps: f64,
 }
 
 impl Optimizer {
@@ -51,6 +53,7 @@ impl Optimizer {
             v,
             lr_scale,
             steps: 0,
+            eps: 1e-8,
         })
     }
 
@@ -62,6 +65,46 @@ impl Optimizer {
                 *s *= scale;
             }
         }
+    }
+
+    /// Scales the gradients of this optimiser's parameters so that their global L2 norm is at
+    /// most `max_norm` (torch.nn.utils.clip_grad_norm_) and returns the norm before the clip.
+    pub fn clip_grad_norm(
+        &self,
+        grads: &mut candle_core::backprop::GradStore,
+        max_norm: f64,
+    ) -> Result<f64> {
+        let mut sq = 0f64;
+        for (_, p) in &self.params {
+            if let Some(g) = grads.get(p.as_tensor()) {
+                if g.dtype() == candle_core::DType::F32 && g.is_contiguous() {
+                    // Read in place (lent mutably only to be read): no squared copy.
+                    with_f32_mut(g, |v| {
+                        sq += v
+                            .par_chunks(CHUNK)
+                            .map(|c| c.iter().map(|&x| (x as f64) * (x as f64)).sum::<f64>())
+                            .sum::<f64>();
+                        Ok(())
+                    })?;
+                } else {
+                    sq += g
+                        .to_dtype(candle_core::DType::F64)?
+                        .sqr()?
+                        .sum_all()?
+                        .to_scalar::<f64>()?;
+                }
+            }
+        }
+        let norm = sq.sqrt();
+        let scale = max_norm / (norm + 1e-6);
+        if scale < 1.0 {
+            for (_, p) in &self.params {
+                if let Some(g) = grads.remove(p.as_tensor()) {
+                    grads.insert(p.as_tensor(), (g * scale)?);
+                }
+            }
+        }
+        Ok(norm)
     }
 
     /// One update with learning rate `lr` from the gradients of `loss`.
@@ -89,14 +132,14 @@ impl Optimizer {
             }
             match self.kind {
                 OptimizerKind::RmsProp => {
-                    let (alpha, eps) = (0.99, 1e-8);
+                    let (alpha, eps) = (0.99, self.eps);
                     let v = ((&self.v[i] * alpha)? + (g.sqr()? * (1.0 - alpha))?)?;
                     let upd = (g / (v.sqrt()? + eps)?)?;
                     p.set(&(p.as_tensor() - (upd * lr)?)?)?;
                     self.v[i] = v;
                 }
                 OptimizerKind::Adam => {
-                    let (b1, b2, eps) = (0.9f64, 0.999f64, 1e-8);
+                    let (b1, b2, eps) = (0.9f64, 0.999f64, self.eps);
                     let m = ((&self.m[i] * b1)? + (g * (1.0 - b1))?)?;
                     let v = ((&self.v[i] * b2)? + (g.sqr()? * (1.0 - b2))?)?;
                     let mh = (&m / (1.0 - b1.powi(t)))?;
@@ -119,7 +162,7 @@ impl Optimizer {
     /// size instead of 7.)
     fn fused_step_f32(&mut self, i: usize, g: &Tensor, lr: f64) -> Result<()> {
         let g = g.to_dtype(candle_core::DType::F32)?.contiguous()?;
-        let (lr, b1, b2, eps) = (lr as f32, 0.9f32, 0.999f32, 1e-8f32);
+        let (lr, b1, b2, eps) = (lr as f32, 0.9f32, 0.999f32, self.eps as f32);
         let t = self.steps as i32;
         let (c1, c2) = (
             (1.0 - 0.9f64.powi(t)) as f32,

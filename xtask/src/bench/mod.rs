@@ -4,6 +4,7 @@
 mod conv2d;
 mod lstm;
 mod op_table;
+mod policy;
 mod render;
 mod train_step;
 mod vo_step;
@@ -29,6 +30,9 @@ pub enum Bench {
     /// The VO step an agent runs (network + test-time refinement, batched over environments)
     /// on rendered frames: `vo-step res=WxH envs=N: <x> steps/s`.
     VoStep(vo_step::Args),
+    /// The navigation policy: rollout inference and the PPO update, as
+    /// `policy_reference.py` times them in PyTorch, with a per-op table.
+    Policy(policy::Args),
 }
 
 impl Bench {
@@ -40,6 +44,7 @@ impl Bench {
             Bench::Conv2d(a) => conv2d::run(a),
             Bench::Lstm(a) => lstm::run(a),
             Bench::VoStep(a) => vo_step::run(a),
+            Bench::Policy(a) => policy::run(a),
         }
     }
 }

@@ -1,0 +1,165 @@
+//! `train-policy`'s run config (`configs/policy/*.toml`) and the facts saved beside trained
+//! weights (`policy.json`), which `uvonav eval --agent <folder>` reads back.
+
+use super::net::PolicyConfig;
+use crate::rl::update::UpdateConfig;
+use anyhow::{Context, Result};
+use serde::{Deserialize, Serialize};
+use std::path::Path;
+
+/// Where the policy's goal input comes from.
+#[derive(Clone, Copy, Debug, PartialEq, Eq, Serialize, Deserialize)]
+pub enum GoalSensor {
+    /// BASELINE with the true pose: habitat's `pointgoal_with_gps_compass`, the goal relative to
+    /// the current true pose (the paper's Table II row 0).
+    #[serde(rename = "gps-compass")]
+    GpsCompass,
+}
+
+/// The environments a run trains in.
+#[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct EnvSection {
+    /// Split of the procedural apartments (`train`).
+    pub split: String,
+    /// Episodes sampled per scene (deterministic in the seed); episodes are drawn from all of
+    /// them at random.
+    pub episodes_per_scene: usize,
+    /// Only the first N scenes of the split (all when absent): for tiny test runs.
+    pub scenes: Option<usize>,
+    /// The camera's horizontal field of view, degrees.
+    pub hfov_deg: f32,
+}
+
+/// One phase of a run. Phases follow each other; each sets how the acting policy is mixed with
+/// the expert and what the update learns.
+#[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct Phase {
+    pub name: String,
+    /// Frames (environment steps) this phase lasts.
+    pub frames: u64,
+    /// Probability that a step executes the expert's action instead of the policy's, linear
+    /// from `expert_share_start` to `expert_share_end` over the phase (DAgger's beta; 1 is
+    /// behaviour cloning on the expert's own trajectories, 0 is the policy alone).
+    pub expert_share_start: f64,
+    pub expert_share_end: f64,
+    /// Learning rate, linear from `lr` to `lr_end` over the phase.
+    pub lr: f64,
+    pub lr_end: f64,
+    pub update: UpdateConfig,
+}
+
+#[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct TrainSection {
+    pub goal_sensor: GoalSensor,
+    /// Environments stepped together.
+    pub envs: usize,
+    /// Steps per rollout (each update learns from envs x rollout_steps frames).
+    pub rollout_steps: usize,
+    pub gamma: f32,
+    pub gae_lambda: f32,
+    pub adam_eps: f64,
+    pub seed: u64,
+    /// A checkpoint every this many updates (and at the end).
+    pub checkpoint_every: usize,
+    /// Start from these weights (a safetensors file of the same network, e.g. another run's
+    /// `phase-dagger.safetensors`) instead of the seeded initialisation.
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub init: Option<std::path::PathBuf>,
+}
+
+#[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct TrainPolicyConfig {
+    pub net: PolicyConfig,
+    pub env: EnvSection,
+    pub train: TrainSection,
+    pub phase: Vec<Phase>,
+}
+
+impl TrainPolicyConfig {
+    pub fn load(path: &Path) -> Result<Self> {
+        let s = std::fs::read_to_string(path)
+            .with_context(|| format!("reading policy config {}", path.display()))?;
+        let c: Self = toml::from_str(&s)
+            .with_context(|| format!("parsing policy config {}", path.display()))?;
+        c.validate()
+            .with_context(|| format!("policy config {}", path.display()))?;
+        Ok(c)
+    }
+
+    pub fn validate(&self) -> Result<()> {
+        anyhow::ensure!(!self.phase.is_empty(), "no [[phase]]");
+        anyhow::ensure!(self.train.envs >= 1, "train.envs must be at least 1");
+        anyhow::ensure!(
+            self.train.rollout_steps >= 1,
+            "train.rollout_steps must be at least 1"
+        );
+        anyhow::ensure!(
+            self.train.checkpoint_every >= 1,
+            "train.checkpoint_every must be at least 1"
+        );
+        for p in &self.phase {
+            for (k, v) in [
+                ("expert_share_start", p.expert_share_start),
+                ("expert_share_end", p.expert_share_end),
+            ] {
+                anyhow::ensure!(
+                    (0.0..=1.0).contains(&v),
+                    "phase '{}': {k} = {v} is not in [0, 1]",
+                    p.name
+                );
+            }
+            anyhow::ensure!(
+                p.update.minibatches >= 1 && p.update.minibatches <= self.train.envs,
+                "phase '{}': minibatches must be in 1..=envs (sequences are split by environment)",
+                p.name
+            );
+        }
+        Ok(())
+    }
+
+    pub fn to_toml(&self) -> String {
+        toml::to_string(self).expect("a policy config serialises")
+    }
+
+    /// Frames of all phases together.
+    pub fn total_frames(&self) -> u64 {
+        self.phase.iter().map(|p| p.frames).sum()
+    }
+
+    /// The phase at `frames` done, and how far into it (0..1).
+    pub fn phase_at(&self, frames: u64) -> (&Phase, f64) {
+        let mut start = 0;
+        for p in &self.phase {
+            if frames < start + p.frames {
+                return (p, (frames - start) as f64 / p.frames.max(1) as f64);
+            }
+            start += p.frames;
+        }
+        (
+            self.phase.last().expect("validated: one phase at least"),
+            1.0,
+        )
+    }
+}
+
+/// What a trained policy's folder says of it (`policy.json` beside the weights).
+#[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
+pub struct PolicyMeta {
+    pub net: PolicyConfig,
+    pub goal_sensor: GoalSensor,
+    pub hfov_deg: f32,
+    /// Frames trained on.
+    pub frames: u64,
+}
+
+impl PolicyMeta {
+    pub fn load(path: &Path) -> Result<Self> {
+        let s =
+            std::fs::read_to_string(path).with_context(|| format!("reading {}", path.display()))?;
+        serde_json::from_str(&s).with_context(|| format!("parsing {}", path.display()))
+    }
+}

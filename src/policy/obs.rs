@@ -1,0 +1,116 @@
+//! What the policy's inputs are made of: depth normalised as habitat does (clipped to
+//! [0, `MAX_DEPTH_M`], divided by it), the goal as [rho, cos phi, sin phi], the previous action.
+
+use super::net::NO_ACTION;
+use candle_core::{Device, Result, Tensor};
+use sim::agent::Action;
+
+/// habitat's depth sensor range for PointNav (`max_depth` 10 m, `normalize_depth`).
+pub const MAX_DEPTH_M: f32 = 10.0;
+
+/// Writes the normalised depth of one frame into `out` (same length).
+pub fn normalise_depth(depth_m: &[f32], out: &mut [f32]) {
+    for (o, &d) in out.iter_mut().zip(depth_m) {
+        *o = if d.is_finite() {
+            d.clamp(0.0, MAX_DEPTH_M) / MAX_DEPTH_M
+        } else {
+            0.0
+        };
+    }
+}
+
+/// The goal (rho m, phi rad, phi > 0 left) as the policy's three inputs.
+pub fn goal_features(polar: [f32; 2]) -> [f32; 3] {
+    [polar[0], polar[1].cos(), polar[1].sin()]
+}
+
+/// The previous-action id the embedding takes (`NO_ACTION` at an episode's start).
+pub fn action_id(prev: Option<Action>) -> u32 {
+    prev.map_or(NO_ACTION, |a| a.id() as u32)
+}
+
+/// One step of N environments as tensors: depth (N, 1, H, W), goal (N, 3), previous action (N,)
+/// and resets (1, N).
+pub struct StepTensors {
+    pub depth: Tensor,
+    pub goal: Tensor,
+    pub prev_action: Tensor,
+    pub resets: Tensor,
+}
+
+impl StepTensors {
+    pub fn new(
+        depth: Vec<f32>,
+        goal: Vec<f32>,
+        prev: Vec<u32>,
+        resets: Vec<f32>,
+        (h, w): (usize, usize),
+        dev: &Device,
+    ) -> Result<Self> {
+        let n = prev.len();
+        Ok(Self {
+            depth: Tensor::from_vec(depth, (n, 1, h, w), dev)?,
+            goal: Tensor::from_vec(goal, (n, 3), dev)?,
+            prev_action: Tensor::from_vec(prev, n, dev)?,
+            resets: Tensor::from_vec(resets, (1, n), dev)?,
+        })
+    }
+
+    pub fn input(&self) -> super::PolicyInput<'_> {
+        super::PolicyInput {
+            depth: &self.depth,
+            goal: &self.goal,
+            prev_action: &self.prev_action,
+            resets: &self.resets,
+            aim: None,
+        }
+    }
+}
+
+/// Picks an action from logits: the argmax (`deterministic`) or a sample with `u` in [0, 1).
+pub fn choose(logits: &[f32], deterministic: bool, u: f64) -> (u32, f32) {
+    let m = logits.iter().cloned().fold(f32::MIN, f32::max);
+    let e: Vec<f64> = logits.iter().map(|&l| ((l - m) as f64).exp()).collect();
+    let z: f64 = e.iter().sum();
+    let pick = if deterministic {
+        let mut best = 0;
+        for (i, &l) in logits.iter().enumerate() {
+            if l > logits[best] {
+                best = i;
+            }
+        }
+        best
+    } else {
+        let mut acc = 0.0;
+        let mut k = e.len() - 1;
+        for (i, &p) in e.iter().enumerate() {
+            acc += p / z;
+            if u < acc {
+                k = i;
+                break;
+            }
+        }
+        k
+    };
+    (pick as u32, ((e[pick] / z).ln()) as f32)
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn choose_samples_by_probability_and_argmax_is_the_largest() {
+        let logits = [0.0f32, (3f32).ln(), f32::NEG_INFINITY.max(-50.0), 0.0];
+        // Probabilities about 0.2, 0.6, 0, 0.2.
+        assert_eq!(choose(&logits, true, 0.0).0, 1);
+        assert_eq!(choose(&logits, false, 0.1).0, 0);
+        assert_eq!(choose(&logits, false, 0.5).0, 1);
+        assert_eq!(choose(&logits, false, 0.9).0, 3);
+        let (_, lp) = choose(&logits, false, 0.5);
+        assert!((lp - 0.6f32.ln()).abs() < 1e-4);
+        let mut d = vec![0.0; 3];
+        normalise_depth(&[-1.0, 5.0, 20.0], &mut d);
+        assert_eq!(d, vec![0.0, 0.5, 1.0]);
+    }
+}

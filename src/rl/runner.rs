@@ -1,0 +1,499 @@
+//! `uvonav train-policy`'s runner: environments stepped in a batch (one render call per step),
+//! the policy acting, the geodesic expert labelling every step, rollouts stored and learned from
+//! by [`update`](super::update), the run folder checkpointed and resumed.
+//!
+//! Each phase of the config mixes the acting policy with the expert (DAgger's beta) and weighs
+//! imitation against PPO; `configs/policy/oracle-cpu.toml` runs behaviour cloning, then DAgger,
+//! then PPO. The expert and the GPS+compass goal read the true pose: this runner trains the
+//! labelled GPS+compass baseline (the oracle), and nothing it trains is GPS-free.
+
+use super::gae::{gae, Rollout};
+use super::run_folder::{plot_curves, read_rows, Folder, Row, TrainState, CSV_HEADER};
+use super::storage::RolloutStorage;
+use super::update::{update, Targets, UpdateStats};
+use crate::eval::episodes::{split_episodes, EpisodeSet};
+use crate::nn::init::SeededVarMap;
+use crate::nn::io::named_vars;
+use crate::policy::config::{GoalSensor, PolicyMeta, TrainPolicyConfig};
+use crate::policy::obs::{action_id, choose, goal_features, normalise_depth, StepTensors};
+use crate::policy::{PolicyNet, RecurrentState};
+use crate::progress::Progress;
+use crate::vo::optim::{Optimizer, OptimizerKind};
+use anyhow::{bail, Context, Result};
+use candle_core::{DType, Device, Tensor};
+use candle_nn::{VarBuilder, VarMap};
+use sim::agent::Action;
+use sim::env::{BatchEnv, EnvConfig, NavEnv, StepOutcome};
+use sim::nav::ShortestPathFollower;
+use sim::render::CameraSpec;
+use sim::rng::Rng;
+use sim::scene::apartment::Split;
+use std::collections::VecDeque;
+use std::io::Write;
+use std::path::Path;
+use std::time::Instant;
+
+/// Episodes the logged means run over (habitat-baselines' window of 50 per worker, about).
+const WINDOW: usize = 100;
+
+/// What one finished training episode scored.
+#[derive(Clone, Copy)]
+struct Finished {
+    reward: f32,
+    success: bool,
+    spl: f32,
+    soft_spl: f32,
+    distance: f32,
+}
+
+/// The environments of a run and everything per environment the runner carries between steps.
+struct Envs<'a> {
+    set: &'a EpisodeSet,
+    config: EnvConfig,
+    batch: BatchEnv,
+    /// Each environment's running reward sum.
+    reward_sum: Vec<f32>,
+    /// Drawing the next episode of each slot.
+    rng: Rng,
+    seed: u64,
+    started: u64,
+}
+
+impl<'a> Envs<'a> {
+    fn new(set: &'a EpisodeSet, config: EnvConfig, n: usize, seed: u64) -> Result<Self> {
+        let mut rng = Rng::derive(seed, 0xe915);
+        let mut started = 0;
+        let mut envs = Vec::with_capacity(n);
+        for _ in 0..n {
+            envs.push(Self::draw(set, &config, &mut rng, seed, started)?);
+            started += 1;
+        }
+        Ok(Self {
+            set,
+            config,
+            batch: BatchEnv::new(envs),
+            reward_sum: vec![0.0; n],
+            rng,
+            seed,
+            started,
+        })
+    }
+
+    fn draw(
+        set: &EpisodeSet,
+        config: &EnvConfig,
+        rng: &mut Rng,
+        seed: u64,
+        started: u64,
+    ) -> Result<NavEnv> {
+        let ep = &set.episodes[rng.below(set.episodes.len())];
+        let actuation_seed = Rng::derive(seed, 0xac70_0000 ^ started).next_u64();
+        Ok(NavEnv::new(
+            set.scenes[&ep.scene_id].clone(),
+            config.clone(),
+            ep,
+            actuation_seed,
+        )?)
+    }
+
+    fn restart(&mut self, i: usize) -> Result<()> {
+        let env = Self::draw(
+            self.set,
+            &self.config,
+            &mut self.rng,
+            self.seed,
+            self.started,
+        )?;
+        self.started += 1;
+        self.batch.replace(i, env);
+        self.reward_sum[i] = 0.0;
+        Ok(())
+    }
+}
+
+/// The goal input of environment `e` for the run's goal sensor.
+fn goal_of(sensor: GoalSensor, e: &NavEnv) -> [f32; 3] {
+    match sensor {
+        GoalSensor::GpsCompass => goal_features(e.oracle_pointgoal_with_gps_compass()),
+    }
+}
+
+/// Writes the policy inputs of every environment (or only `which`) into `depth` and `goal`.
+fn observe(
+    envs: &Envs,
+    sensor: GoalSensor,
+    which: &[usize],
+    depth: &mut [f32],
+    goal: &mut [f32],
+    prev: &mut [u32],
+) {
+    let px = envs.config.camera.width * envs.config.camera.height;
+    for (k, &i) in which.iter().enumerate() {
+        let e = &envs.batch.envs[i];
+        normalise_depth(
+            &envs.batch.depth_m[i * px..(i + 1) * px],
+            &mut depth[k * px..(k + 1) * px],
+        );
+        goal[k * 3..k * 3 + 3].copy_from_slice(&goal_of(sensor, e));
+        prev[k] = action_id(e.proprio().prev_action);
+    }
+}
+
+/// Values (and the state they leave) of one step for the environments `which`.
+fn step_values(
+    net: &PolicyNet,
+    envs: &Envs,
+    sensor: GoalSensor,
+    which: &[usize],
+    state: &RecurrentState,
+    dev: &Device,
+) -> Result<Vec<f32>> {
+    let px = envs.config.camera.width * envs.config.camera.height;
+    let n = which.len();
+    let (mut d, mut g, mut p) = (vec![0.0; n * px], vec![0.0; n * 3], vec![0; n]);
+    observe(envs, sensor, which, &mut d, &mut g, &mut p);
+    let cam = &envs.config.camera;
+    let x = StepTensors::new(d, g, p, vec![0.0; n], (cam.height, cam.width), dev)?;
+    let idx = Tensor::from_vec(which.iter().map(|&i| i as u32).collect::<Vec<_>>(), n, dev)?;
+    let sub = state.select(&idx)?;
+    let out = net.forward(&x.input(), &sub)?;
+    Ok(out.values.flatten_all()?.to_vec1::<f32>()?)
+}
+
+fn lerp(a: f64, b: f64, t: f64) -> f64 {
+    a + (b - a) * t
+}
+
+/// Trains the policy `cfg` describes into the run folder `out` (resuming a run found there).
+pub fn train(cfg: &TrainPolicyConfig, out: &Path) -> Result<TrainState> {
+    let dev = Device::Cpu;
+    let (folder, resumed) = Folder::open(out, cfg)?;
+    let split = match cfg.env.split.as_str() {
+        "train" => Split::Train,
+        "val" => Split::Val,
+        "test" => Split::Test,
+        other => bail!("env.split = '{other}': one of train, val, test"),
+    };
+    let t0 = Instant::now();
+    eprintln!(
+        "train-policy: sampling {} episodes per scene in the {} split ...",
+        cfg.env.episodes_per_scene, cfg.env.split
+    );
+    let episodes = split_episodes(
+        split,
+        cfg.env.episodes_per_scene,
+        cfg.train.seed,
+        cfg.env.scenes,
+    )?;
+    let set = EpisodeSet::new(episodes, false, &format!("the {} split", cfg.env.split))?;
+    eprintln!(
+        "train-policy: {} episodes in {} scenes ready in {:.0} s",
+        set.episodes.len(),
+        set.scenes.len(),
+        t0.elapsed().as_secs_f64()
+    );
+    let mut camera = CameraSpec::new(cfg.net.depth_width, cfg.net.depth_height);
+    camera.hfov_deg = cfg.env.hfov_deg;
+    let env_config = EnvConfig {
+        camera: camera.clone(),
+        ..EnvConfig::default()
+    };
+    let meta = PolicyMeta {
+        net: cfg.net.clone(),
+        goal_sensor: cfg.train.goal_sensor,
+        hfov_deg: cfg.env.hfov_deg,
+        frames: 0,
+    };
+    let vm = VarMap::new();
+    let vb = VarBuilder::from_backend(
+        Box::new(SeededVarMap::new(vm.clone(), cfg.train.seed)),
+        DType::F32,
+        dev.clone(),
+    );
+    let net = PolicyNet::new(vb, &cfg.net)?;
+    let mut opt = Optimizer::new(OptimizerKind::Adam, named_vars(&vm))?;
+    opt.eps = cfg.train.adam_eps;
+    let mut vm = vm;
+    let mut state = match resumed {
+        Some(s) => {
+            vm.load(folder.dir.join(&s.model_file))
+                .with_context(|| format!("resuming from {}", s.model_file))?;
+            opt.load(&folder.dir.join(&s.optim_file))?;
+            eprintln!(
+                "train-policy: resuming at update {} ({} frames) from {}",
+                s.updates,
+                s.frames,
+                folder.dir.join(&s.model_file).display()
+            );
+            s
+        }
+        None => {
+            if let Some(init) = &cfg.train.init {
+                let path = crate::paths::existing(init, "train.init weights")?;
+                crate::nn::io::load_into(&vm, &path, "initial policy weights", &dev)?;
+                eprintln!("train-policy: starting from {}", path.display());
+            }
+            TrainState::default()
+        }
+    };
+    let csv_path = folder.dir.join("train.csv");
+    let mut rows = read_rows(&csv_path, state.updates)?;
+    let mut csv = std::fs::File::create(&csv_path)?;
+    writeln!(csv, "{CSV_HEADER}")?;
+    for r in &rows {
+        writeln!(csv, "{}", r.line)?;
+    }
+    csv.flush()?;
+
+    let (n, t_len) = (cfg.train.envs, cfg.train.rollout_steps);
+    let px = camera.width * camera.height;
+    // Environments restart with fresh episodes on resume, drawn from a seed of the update.
+    let mut envs = Envs::new(
+        &set,
+        env_config,
+        n,
+        Rng::derive(cfg.train.seed, 0x7a11 + state.updates).next_u64(),
+    )?;
+    let expert = ShortestPathFollower::default();
+    let sensor = cfg.train.goal_sensor;
+    let mut rec = RecurrentState::zeros(&cfg.net, n, &dev)?;
+    let mut done_before = vec![true; n];
+    let mut storage = RolloutStorage::new(t_len, n, px);
+    let mut finished: VecDeque<Finished> = VecDeque::new();
+    let total = cfg.total_frames();
+    let mut progress = Progress::resumed("frames", total as usize, state.frames as usize);
+    let run_start = Instant::now();
+    let elapsed0 = state.elapsed_s;
+    let mut window_start = (Instant::now(), state.frames);
+    while state.frames < total {
+        let (phase, into) = cfg.phase_at(state.frames);
+        let share = lerp(phase.expert_share_start, phase.expert_share_end, into);
+        let lr = lerp(phase.lr, phase.lr_end, into);
+        let mut rng = Rng::derive(cfg.train.seed, 0xac7 + state.updates);
+        let rollout_t0 = Instant::now();
+        storage.begin(rec.detach(), done_before.clone());
+        for t in 0..t_len {
+            let row = t * n;
+            let all: Vec<usize> = (0..n).collect();
+            {
+                let (d, g, p) = (
+                    &mut storage.depth[row * px..(row + n) * px],
+                    &mut storage.goal[row * 3..(row + n) * 3],
+                    &mut storage.prev_action[row..row + n],
+                );
+                observe(&envs, sensor, &all, d, g, p);
+            }
+            let resets: Vec<f32> = done_before.iter().map(|&b| b as u8 as f32).collect();
+            let x = StepTensors::new(
+                storage.depth[row * px..(row + n) * px].to_vec(),
+                storage.goal[row * 3..(row + n) * 3].to_vec(),
+                storage.prev_action[row..row + n].to_vec(),
+                resets,
+                (camera.height, camera.width),
+                &dev,
+            )?;
+            let o = net.forward(&x.input(), &rec)?;
+            rec = o.state.detach();
+            let logits = o.logits.reshape((n, ()))?.to_vec2::<f32>()?;
+            let values = o.values.flatten_all()?.to_vec1::<f32>()?;
+            let mut actions = Vec::with_capacity(n);
+            for i in 0..n {
+                let e = &envs.batch.envs[i];
+                let label =
+                    expert.next_action(e.geodesic_field(), &e.assets().world, &e.true_state());
+                let (mine, _) = choose(&logits[i], false, rng.uniform());
+                let act = if rng.bernoulli(share) {
+                    label.id() as u32
+                } else {
+                    mine
+                };
+                let (_, lp) = choose_logp(&logits[i], act);
+                storage.actions[row + i] = act;
+                storage.log_probs[row + i] = lp;
+                storage.values[row + i] = values[i];
+                storage.expert[row + i] = label.id() as u32;
+                actions.push(Action::from_id(act as u8).expect("an action id"));
+            }
+            let outs = envs.batch.step(&actions);
+            let mut truncated = vec![];
+            for (i, o) in outs.iter().enumerate() {
+                let o: &StepOutcome = o.as_ref().expect("every slot runs an episode");
+                storage.rewards[t][i] = o.reward;
+                storage.terminated[t][i] = o.terminated;
+                storage.truncated[t][i] = o.truncated;
+                envs.reward_sum[i] += o.reward;
+                if o.truncated {
+                    truncated.push(i);
+                }
+                done_before[i] = o.done();
+            }
+            if !truncated.is_empty() {
+                // The value of the cut-off observation, before the environment restarts.
+                let v = step_values(&net, &envs, sensor, &truncated, &rec, &dev)?;
+                for (k, &i) in truncated.iter().enumerate() {
+                    storage.truncated_values[t][i] = v[k];
+                }
+            }
+            for (i, o) in outs.iter().enumerate() {
+                let o = o.as_ref().expect("every slot runs an episode");
+                if let Some(m) = o.metrics {
+                    finished.push_back(Finished {
+                        reward: envs.reward_sum[i],
+                        success: m.success,
+                        spl: m.spl,
+                        soft_spl: m.soft_spl,
+                        distance: m.distance_to_goal_m,
+                    });
+                    if finished.len() > WINDOW {
+                        finished.pop_front();
+                    }
+                    state.episodes += 1;
+                    envs.restart(i)?;
+                }
+            }
+            storage.len += 1;
+        }
+        // The bootstrap: the critic's value of the observation after the rollout (the state
+        // of environments that just restarted is reset inside the forward).
+        let all: Vec<usize> = (0..n).collect();
+        let keep: Vec<f32> = done_before.iter().map(|&b| 1.0 - b as u8 as f32).collect();
+        let keep = Tensor::from_vec(keep, (n, 1), &dev)?;
+        let masked = rec.map(|t| t.broadcast_mul(&keep))?;
+        let last = step_values(&net, &envs, sensor, &all, &masked, &dev)?;
+        let values: Vec<Vec<f32>> = (0..t_len)
+            .map(|t| storage.values[t * n..(t + 1) * n].to_vec())
+            .collect();
+        let (advantages, returns) = gae(
+            &Rollout {
+                rewards: &storage.rewards,
+                values: &values,
+                last_values: &last,
+                terminated: &storage.terminated,
+                truncated: &storage.truncated,
+                truncated_values: &storage.truncated_values,
+            },
+            cfg.train.gamma,
+            cfg.train.gae_lambda,
+        );
+        let rollout_s = rollout_t0.elapsed().as_secs_f64();
+        let update_t0 = Instant::now();
+        let stats = update(
+            &net,
+            &mut opt,
+            lr,
+            &phase.update,
+            &storage,
+            &Targets {
+                advantages,
+                returns,
+            },
+            &mut rng,
+            &dev,
+        )?;
+        let times = (rollout_s, update_t0.elapsed().as_secs_f64());
+        state.updates += 1;
+        state.frames += (n * t_len) as u64;
+        let (w0, f0) = window_start;
+        let fps = (state.frames - f0) as f64 / w0.elapsed().as_secs_f64().max(1e-9);
+        window_start = (Instant::now(), state.frames);
+        let line = row_line(
+            &state,
+            &phase.name,
+            share,
+            lr,
+            &finished,
+            &stats,
+            fps,
+            times,
+        );
+        writeln!(csv, "{line}")?;
+        csv.flush()?;
+        let row = Row::parse(&line)?;
+        progress.set_message(format!(
+            "{} | reward {:.2} SR {:.0}% SPL {:.2} | {:.0} frames/s",
+            phase.name,
+            row.reward,
+            100.0 * row.success,
+            row.spl,
+            fps
+        ));
+        progress.update(state.frames as usize);
+        rows.push(row);
+        let phase_over = state.frames >= total || cfg.phase_at(state.frames).0.name != phase.name;
+        if phase_over {
+            // Each phase's final weights stay (the checkpoints replace each other).
+            let keep = folder.dir.join(format!("phase-{}.safetensors", phase.name));
+            vm.save(&keep)?;
+        }
+        if phase_over || state.updates % cfg.train.checkpoint_every as u64 == 0 {
+            state.elapsed_s = elapsed0 + run_start.elapsed().as_secs_f64();
+            folder.checkpoint(&vm, &opt, &mut state)?;
+            let meta = PolicyMeta {
+                frames: state.frames,
+                ..meta.clone()
+            };
+            crate::dataset::format::write_atomic(
+                &folder.dir.join("policy.json"),
+                serde_json::to_string_pretty(&meta)?.as_bytes(),
+            )?;
+            plot_curves(&rows, WINDOW, &folder.dir.join("curves.png")).ok();
+        }
+    }
+    progress.finish(state.frames as usize);
+    std::fs::copy(
+        folder.dir.join(&state.model_file),
+        folder.dir.join("model.safetensors"),
+    )?;
+    Ok(state)
+}
+
+/// The log-probability of action `a` under `logits`.
+fn choose_logp(logits: &[f32], a: u32) -> (u32, f32) {
+    let m = logits.iter().cloned().fold(f32::MIN, f32::max);
+    let z: f32 = logits.iter().map(|&l| (l - m).exp()).sum();
+    (a, logits[a as usize] - m - z.ln())
+}
+
+#[allow(clippy::too_many_arguments)]
+fn row_line(
+    s: &TrainState,
+    phase: &str,
+    share: f64,
+    lr: f64,
+    fin: &VecDeque<Finished>,
+    st: &UpdateStats,
+    fps: f64,
+    (rollout_s, update_s): (f64, f64),
+) -> String {
+    let k = fin.len().max(1) as f32;
+    let mean = |f: &dyn Fn(&Finished) -> f32| {
+        if fin.is_empty() {
+            f32::NAN
+        } else {
+            fin.iter().map(f).sum::<f32>() / k
+        }
+    };
+    format!(
+        "{},{},{},{},{:.4},{:.3e},{:.4},{:.4},{:.4},{:.4},{:.4},{:.5},{:.5},{:.5},{:.5},{:.4},{:.4},{:.1},{:.3},{:.3}",
+        s.updates,
+        s.frames,
+        s.episodes,
+        phase,
+        share,
+        lr,
+        mean(&|f| f.reward),
+        mean(&|f| f.success as u8 as f32),
+        mean(&|f| f.spl),
+        mean(&|f| f.soft_spl),
+        mean(&|f| f.distance),
+        st.policy_loss,
+        st.value_loss,
+        st.entropy,
+        st.imitation_loss,
+        st.expert_agreement,
+        st.grad_norm,
+        fps,
+        rollout_s,
+        update_s
+    )
+}

@@ -1,0 +1,172 @@
+//! `uvonav train-policy` end to end on a tiny config: a run killed mid-way resumes from its last
+//! checkpoint and finishes with every update logged once; its folder then evaluates as an agent
+//! (`uvonav eval --agent <folder>`), byte-identical twice with the same seed.
+
+use std::path::Path;
+use std::process::{Command, Stdio};
+use std::time::{Duration, Instant};
+
+const TINY: &str = r#"
+[net]
+depth_width = 32
+depth_height = 24
+encoder_width = 8
+encoder_groups = 4
+compressed_features = 64
+visual_features = 24
+goal_features = 8
+action_features = 8
+aim_features = 0
+hidden = 16
+layers = 2
+
+[env]
+split = "train"
+episodes_per_scene = 4
+scenes = 1
+hfov_deg = 70.0
+
+[train]
+goal_sensor = "gps-compass"
+envs = 2
+rollout_steps = 8
+gamma = 0.99
+gae_lambda = 0.95
+adam_eps = 1e-5
+seed = 3
+checkpoint_every = 1
+
+[[phase]]
+name = "bc"
+frames = 320
+expert_share_start = 1.0
+expert_share_end = 0.5
+lr = 1e-3
+lr_end = 1e-3
+[phase.update]
+epochs = 1
+minibatches = 2
+max_grad_norm = 1.0
+clip = 0.2
+value_coef = 0.5
+entropy_coef = 0.0
+ppo_weight = 0.0
+imitation_weight = 1.0
+
+[[phase]]
+name = "ppo"
+frames = 320
+expert_share_start = 0.0
+expert_share_end = 0.0
+lr = 2.5e-4
+lr_end = 0.0
+[phase.update]
+epochs = 2
+minibatches = 2
+max_grad_norm = 0.2
+clip = 0.2
+value_coef = 0.5
+entropy_coef = 0.01
+ppo_weight = 1.0
+imitation_weight = 0.0
+"#;
+
+fn uvonav() -> Command {
+    let mut c = Command::new(env!("CARGO_BIN_EXE_uvonav"));
+    c.env("UVONAV_HOME", env!("CARGO_MANIFEST_DIR"));
+    c
+}
+
+fn updates_done(dir: &Path) -> u64 {
+    std::fs::read_to_string(dir.join("state.json"))
+        .ok()
+        .and_then(|s| serde_json::from_str::<serde_json::Value>(&s).ok())
+        .and_then(|v| v["updates"].as_u64())
+        .unwrap_or(0)
+}
+
+#[test]
+fn a_killed_run_resumes_and_its_folder_evaluates_deterministically() {
+    let tmp = tempfile::tempdir().unwrap();
+    let cfg = tmp.path().join("tiny.toml");
+    std::fs::write(&cfg, TINY).unwrap();
+    let run = tmp.path().join("run");
+    let args = |c: &mut Command| {
+        c.args(["--quiet", "train-policy", "--config"])
+            .arg(&cfg)
+            .arg("--out")
+            .arg(&run);
+    };
+    // 40 updates of 16 frames; killed once two checkpoints are committed.
+    let mut first = uvonav();
+    args(&mut first);
+    let mut child = first.stderr(Stdio::null()).spawn().unwrap();
+    let t0 = Instant::now();
+    while updates_done(&run) < 2 {
+        assert!(t0.elapsed() < Duration::from_secs(300), "no checkpoint");
+        assert!(
+            child.try_wait().unwrap().is_none(),
+            "finished before the kill"
+        );
+        std::thread::sleep(Duration::from_millis(10));
+    }
+    child.kill().unwrap();
+    child.wait().unwrap();
+    let at_kill = updates_done(&run);
+    assert!((2..40).contains(&at_kill), "killed at update {at_kill}");
+
+    let mut second = uvonav();
+    args(&mut second);
+    let out = second.output().unwrap();
+    let err = String::from_utf8_lossy(&out.stderr);
+    assert!(out.status.success(), "{err}");
+    assert!(
+        err.contains(&format!("resuming at update {at_kill}")),
+        "{err}"
+    );
+    assert_eq!(updates_done(&run), 40);
+    let csv = std::fs::read_to_string(run.join("train.csv")).unwrap();
+    let updates: Vec<u64> = csv
+        .lines()
+        .skip(1)
+        .map(|l| l.split(',').next().unwrap().parse().unwrap())
+        .collect();
+    assert_eq!(updates, (1..=40).collect::<Vec<_>>(), "every update once");
+    for f in [
+        "model.safetensors",
+        "policy.json",
+        "curves.png",
+        "phase-bc.safetensors",
+        "phase-ppo.safetensors",
+    ] {
+        assert!(run.join(f).exists(), "{f}");
+    }
+    // A config that differs from the run's is refused, the run left alone.
+    std::fs::write(&cfg, TINY.replace("seed = 3", "seed = 4")).unwrap();
+    let mut third = uvonav();
+    args(&mut third);
+    let out = third.output().unwrap();
+    assert!(!out.status.success());
+    assert!(String::from_utf8_lossy(&out.stderr).contains("different config"));
+
+    // The run folder as an agent: the same seed gives byte-identical episodes.
+    let eval = |name: &str| {
+        let o = tmp.path().join(name);
+        let out = uvonav()
+            .args(["--quiet", "eval", "--agent"])
+            .arg(&run)
+            .args(["--split", "val", "--limit", "3", "--envs", "2", "--out"])
+            .arg(&o)
+            .output()
+            .unwrap();
+        let stdout = String::from_utf8_lossy(&out.stdout).to_string();
+        assert!(
+            out.status.success(),
+            "{}",
+            String::from_utf8_lossy(&out.stderr)
+        );
+        assert!(stdout.starts_with("eval val oracle: SR "), "{stdout}");
+        std::fs::read(o.join("episodes.csv")).unwrap()
+    };
+    assert_eq!(eval("a"), eval("b"));
+}
