@@ -138,6 +138,7 @@ fn a_killed_run_resumes_and_its_folder_evaluates_deterministically() {
         "curves.png",
         "phase-bc.safetensors",
         "phase-ppo.safetensors",
+        "episodes.json.gz",
     ] {
         assert!(run.join(f).exists(), "{f}");
     }

@@ -152,7 +152,7 @@ pub struct PolicyMeta {
     pub net: PolicyConfig,
     pub goal_sensor: GoalSensor,
     pub hfov_deg: f32,
-    /// Frames trained on.
+    /// Frames trained on, those of the run its `train.init` weights came from included.
     pub frames: u64,
 }
 

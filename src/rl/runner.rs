@@ -28,6 +28,7 @@ use sim::nav::ShortestPathFollower;
 use sim::render::CameraSpec;
 use sim::rng::Rng;
 use sim::scene::apartment::Split;
+use sim::task::episode::{read_episodes, write_episodes, EpisodeFile};
 use std::collections::VecDeque;
 use std::io::Write;
 use std::path::Path;
@@ -175,16 +176,30 @@ pub fn train(cfg: &TrainPolicyConfig, out: &Path) -> Result<TrainState> {
         other => bail!("env.split = '{other}': one of train, val, test"),
     };
     let t0 = Instant::now();
-    eprintln!(
-        "train-policy: sampling {} episodes per scene in the {} split ...",
-        cfg.env.episodes_per_scene, cfg.env.split
-    );
-    let episodes = split_episodes(
-        split,
-        cfg.env.episodes_per_scene,
-        cfg.train.seed,
-        cfg.env.scenes,
-    )?;
+    // The sampled episodes are kept in the run folder: a resumed run reads them back instead of
+    // sampling again (minutes for the whole train split).
+    let ep_path = folder.dir.join("episodes.json.gz");
+    let episodes = if ep_path.exists() {
+        read_episodes(&ep_path)?.episodes
+    } else {
+        eprintln!(
+            "train-policy: sampling {} episodes per scene in the {} split ...",
+            cfg.env.episodes_per_scene, cfg.env.split
+        );
+        let episodes = split_episodes(
+            split,
+            cfg.env.episodes_per_scene,
+            cfg.train.seed,
+            cfg.env.scenes,
+        )?;
+        write_episodes(
+            &ep_path,
+            &EpisodeFile {
+                episodes: episodes.clone(),
+            },
+        )?;
+        episodes
+    };
     let set = EpisodeSet::new(episodes, false, &format!("the {} split", cfg.env.split))?;
     eprintln!(
         "train-policy: {} episodes in {} scenes ready in {:.0} s",
@@ -198,11 +213,23 @@ pub fn train(cfg: &TrainPolicyConfig, out: &Path) -> Result<TrainState> {
         camera: camera.clone(),
         ..EnvConfig::default()
     };
+    // Frames the initial weights had already seen (their run's `policy.json`, when beside them).
+    let init_frames = cfg
+        .train
+        .init
+        .as_ref()
+        .and_then(|p| {
+            crate::paths::resolve(p)
+                .parent()
+                .map(|d| d.join("policy.json"))
+        })
+        .and_then(|p| PolicyMeta::load(&p).ok())
+        .map_or(0, |m| m.frames);
     let meta = PolicyMeta {
         net: cfg.net.clone(),
         goal_sensor: cfg.train.goal_sensor,
         hfov_deg: cfg.env.hfov_deg,
-        frames: 0,
+        frames: init_frames,
     };
     let vm = VarMap::new();
     let vb = VarBuilder::from_backend(
@@ -429,7 +456,7 @@ pub fn train(cfg: &TrainPolicyConfig, out: &Path) -> Result<TrainState> {
             state.elapsed_s = elapsed0 + run_start.elapsed().as_secs_f64();
             folder.checkpoint(&vm, &opt, &mut state)?;
             let meta = PolicyMeta {
-                frames: state.frames,
+                frames: meta.frames + state.frames,
                 ..meta.clone()
             };
             crate::dataset::format::write_atomic(
