@@ -334,7 +334,7 @@ pub fn train(cfg: &TrainPolicyConfig, out: &Path) -> Result<TrainState> {
                 } else {
                     mine
                 };
-                let (_, lp) = choose_logp(&logits[i], act);
+                let lp = log_prob(&logits[i], act);
                 storage.actions[row + i] = act;
                 storage.log_probs[row + i] = lp;
                 storage.values[row + i] = values[i];
@@ -475,10 +475,10 @@ pub fn train(cfg: &TrainPolicyConfig, out: &Path) -> Result<TrainState> {
 }
 
 /// The log-probability of action `a` under `logits`.
-fn choose_logp(logits: &[f32], a: u32) -> (u32, f32) {
+fn log_prob(logits: &[f32], a: u32) -> f32 {
     let m = logits.iter().cloned().fold(f32::MIN, f32::max);
     let z: f32 = logits.iter().map(|&l| (l - m).exp()).sum();
-    (a, logits[a as usize] - m - z.ln())
+    logits[a as usize] - m - z.ln()
 }
 
 #[allow(clippy::too_many_arguments)]

@@ -84,7 +84,7 @@ pub fn update(
     rng: &mut Rng,
     dev: &Device,
 ) -> Result<UpdateStats> {
-    let (t_len, n) = (rollout.steps, rollout.envs);
+    let t_len = rollout.steps;
     anyhow::ensure!(rollout.len == t_len, "the rollout is not full");
     let dones = rollout.dones();
     let (h, w) = (net.cfg.depth_height, net.cfg.depth_width);
@@ -184,7 +184,6 @@ pub fn update(
     stats.imitation_loss /= c;
     stats.expert_agreement /= c;
     stats.grad_norm /= c;
-    let _ = n;
     Ok(stats)
 }
 
