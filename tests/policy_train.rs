@@ -52,6 +52,9 @@ value_coef = 0.5
 entropy_coef = 0.0
 ppo_weight = 0.0
 imitation_weight = 1.0
+[phase.replay]
+capacity_frames = 64
+rollouts_per_update = 2
 
 [[phase]]
 name = "ppo"

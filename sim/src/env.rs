@@ -253,6 +253,8 @@ pub fn move_agent(
 }
 
 /// N episodes stepped together; observations rendered in parallel into one contiguous buffer.
+/// Besides the envs' own camera, a batch may render extra views (other sensors on the same
+/// agent: another resolution or field of view from the same pose), each into its own buffers.
 pub struct BatchEnv {
     pub envs: Vec<NavEnv>,
     camera: CameraSpec,
@@ -260,6 +262,63 @@ pub struct BatchEnv {
     pub rgb: Vec<u8>,
     /// `n * h * w` metres.
     pub depth_m: Vec<f32>,
+    /// The extra views, rendered after the main one at every step.
+    pub views: Vec<View>,
+}
+
+/// One extra view of a [`BatchEnv`]: its camera and the frames of every env.
+pub struct View {
+    pub camera: CameraSpec,
+    pub rgb: Vec<u8>,
+    pub depth_m: Vec<f32>,
+}
+
+impl View {
+    fn new(camera: CameraSpec, envs: usize) -> Self {
+        let n = envs * camera.width * camera.height;
+        Self {
+            camera,
+            rgb: vec![0; n * 3],
+            depth_m: vec![0.0; n],
+        }
+    }
+
+    fn render(&mut self, envs: &[NavEnv]) {
+        render_all(&self.camera, envs, &mut self.rgb, &mut self.depth_m);
+    }
+
+    fn render_one(&mut self, i: usize, e: &NavEnv) {
+        render_slot(&self.camera, i, e, &mut self.rgb, &mut self.depth_m);
+    }
+}
+
+/// Renders env `i` of a batch into its place of `rgb` / `depth_m`.
+fn render_slot(cam: &CameraSpec, i: usize, e: &NavEnv, rgb: &mut [u8], depth_m: &mut [f32]) {
+    let px = cam.width * cam.height;
+    let (rgb, depth) = (
+        &mut rgb[i * px * 3..(i + 1) * px * 3],
+        &mut depth_m[i * px..(i + 1) * px],
+    );
+    with_scratch(|s| {
+        e.assets
+            .renderer
+            .render_into(cam, &cam.pose_of(&e.state), s, rgb, depth)
+    });
+}
+
+/// Renders every env of a batch, in parallel.
+fn render_all(cam: &CameraSpec, envs: &[NavEnv], rgb: &mut [u8], depth_m: &mut [f32]) {
+    let px = cam.width * cam.height;
+    rgb.par_chunks_mut(px * 3)
+        .zip(depth_m.par_chunks_mut(px))
+        .zip(envs.par_iter())
+        .for_each(|((rgb, depth), e)| {
+            with_scratch(|s| {
+                e.assets
+                    .renderer
+                    .render_into(cam, &cam.pose_of(&e.state), s, rgb, depth)
+            })
+        });
 }
 
 impl BatchEnv {
@@ -275,9 +334,22 @@ impl BatchEnv {
             camera,
             rgb: vec![0; n * 3],
             depth_m: vec![0.0; n],
+            views: vec![],
         };
         b.render();
         b
+    }
+
+    /// The same batch with extra views from `cameras` (rendered at once and after every step).
+    pub fn with_views(mut self, cameras: Vec<CameraSpec>) -> Self {
+        self.views = cameras
+            .into_iter()
+            .map(|c| View::new(c, self.envs.len()))
+            .collect();
+        for v in &mut self.views {
+            v.render(&self.envs);
+        }
+        self
     }
 
     /// Steps every env with its action (finished envs are left alone and keep their last frame),
@@ -301,37 +373,18 @@ impl BatchEnv {
             "one camera spec for the whole batch"
         );
         self.envs[i] = env;
-        let px = self.camera.width * self.camera.height;
         let e = &self.envs[i];
-        let (rgb, depth) = (
-            &mut self.rgb[i * px * 3..(i + 1) * px * 3],
-            &mut self.depth_m[i * px..(i + 1) * px],
-        );
-        with_scratch(|s| {
-            e.assets.renderer.render_into(
-                &self.camera,
-                &self.camera.pose_of(&e.state),
-                s,
-                rgb,
-                depth,
-            )
-        });
+        render_slot(&self.camera, i, e, &mut self.rgb, &mut self.depth_m);
+        for v in &mut self.views {
+            v.render_one(i, e);
+        }
     }
 
     fn render(&mut self) {
-        let px = self.camera.width * self.camera.height;
-        let cam = &self.camera;
-        self.rgb
-            .par_chunks_mut(px * 3)
-            .zip(self.depth_m.par_chunks_mut(px))
-            .zip(self.envs.par_iter())
-            .for_each(|((rgb, depth), e)| {
-                with_scratch(|s| {
-                    e.assets
-                        .renderer
-                        .render_into(cam, &cam.pose_of(&e.state), s, rgb, depth)
-                })
-            });
+        render_all(&self.camera, &self.envs, &mut self.rgb, &mut self.depth_m);
+        for v in &mut self.views {
+            v.render(&self.envs);
+        }
     }
 }
 
@@ -504,5 +557,40 @@ mod tests {
             assert_eq!(&b.rgb[i * px * 3..(i + 1) * px * 3], &f.rgb[..]);
             assert_eq!(&b.depth_m[i * px..(i + 1) * px], &f.depth_m[..]);
         }
+    }
+
+    #[test]
+    fn an_extra_view_renders_the_same_pose_with_its_own_camera() {
+        let a = assets();
+        let eps = sample_episodes(
+            &a.grid,
+            "val/1",
+            3,
+            &EpisodeRules::default(),
+            &mut Rng::new(4),
+        )
+        .unwrap();
+        let envs: Vec<NavEnv> = eps
+            .iter()
+            .map(|e| NavEnv::new(a.clone(), small(), e, 5).unwrap())
+            .collect();
+        let mut extra = CameraSpec::new(16, 16);
+        extra.hfov_deg = 90.0;
+        let mut b = BatchEnv::new(envs).with_views(vec![extra.clone()]);
+        let check = |b: &BatchEnv| {
+            let px = 16 * 16;
+            for (i, e) in b.envs.iter().enumerate() {
+                let f = a.renderer.render(&extra, &extra.pose_of(&e.true_state()));
+                let v = &b.views[0];
+                assert_eq!(&v.rgb[i * px * 3..(i + 1) * px * 3], &f.rgb[..]);
+                assert_eq!(&v.depth_m[i * px..(i + 1) * px], &f.depth_m[..]);
+            }
+        };
+        check(&b);
+        b.step(&[Action::TurnLeft, Action::MoveForward, Action::TurnRight]);
+        check(&b);
+        let fresh = NavEnv::new(a.clone(), small(), &eps[0], 9).unwrap();
+        b.replace(1, fresh);
+        check(&b);
     }
 }

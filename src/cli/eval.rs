@@ -6,7 +6,9 @@ use crate::eval::{
     evaluate, Agent, Denoise, EpisodeSet, EvalSettings, ExpertAgent, NoiseSpec, RunOptions,
     Sensors, Summary,
 };
-use crate::policy::agent::PolicyAgent;
+use crate::policy::agent::{GoalSource, PolicyAgent};
+use crate::policy::vo_goal::VoGoalSensor;
+use crate::vo::odometry::Odometry;
 use anyhow::{Context, Result};
 use clap::Parser;
 use sim::env::EnvConfig;
@@ -15,10 +17,24 @@ use std::path::PathBuf;
 
 #[derive(Parser)]
 pub struct Args {
-    /// `expert` (BASELINE with the true pose: the shortest-path follower under the same
-    /// actuation noise, the ceiling for any policy), `oracle` or a policy weights folder.
-    #[arg(long, default_value = "expert")]
+    /// `dropin` (GPS-free: the shipped oracle policy with the VO's dead-reckoned goal, not
+    /// fine-tuned: the paper's drop-in agent), `oracle` (BASELINE with the true pose: the
+    /// shipped GPS+compass policy), `expert` (BASELINE with the true pose: the shortest-path
+    /// follower under the same actuation noise, the ceiling for any policy) or a policy
+    /// weights folder.
+    #[arg(long, default_value = "dropin")]
     agent: String,
+    /// Where a policy's goal input comes from: `vo` (GPS-free dead reckoning by `--vo`) or
+    /// `gps-compass` (the true pose). Default: `vo` for `dropin`, else what the policy was
+    /// trained with.
+    #[arg(long, value_enum)]
+    goal: Option<GoalArg>,
+    /// The frozen stage-I VO of the `vo` goal (weights file or folder).
+    #[arg(long, default_value = "assets/vo/cpu/model.safetensors")]
+    vo: PathBuf,
+    /// Test-time refinement iterations of the VO per step (no labels); 0: the network alone.
+    #[arg(long, default_value_t = 10)]
+    vo_refine: usize,
     /// The split whose episodes run (the episodes `uvonav gen-episodes --split` writes).
     #[arg(long, value_enum, default_value = "val")]
     split: super::SplitArg,
@@ -71,29 +87,73 @@ pub struct Args {
 /// The shipped GPS+compass oracle's weights folder.
 pub const ORACLE_WEIGHTS: &str = "assets/policy/oracle-cpu";
 
-fn make_agent(spec: &str, deterministic: bool) -> Result<Box<dyn Agent>> {
-    match spec {
-        "expert" => Ok(Box::new(ExpertAgent::default())),
-        "oracle" => {
-            let dir =
-                crate::paths::existing(std::path::Path::new(ORACLE_WEIGHTS), "oracle weights")?;
-            Ok(Box::new(PolicyAgent::load(&dir, "oracle", deterministic)?))
+/// Where an evaluated policy's goal comes from.
+#[derive(Clone, Copy, Debug, PartialEq, Eq, clap::ValueEnum)]
+pub enum GoalArg {
+    /// GPS-free: the static start goal dead-reckoned by the frozen VO.
+    Vo,
+    /// BASELINE with the true pose.
+    GpsCompass,
+}
+
+/// The agent `a` names, and (for a VO goal) a description of the VO that settings record.
+fn make_agent(a: &Args) -> Result<(Box<dyn Agent>, Option<String>)> {
+    let (dir, default_goal) = match a.agent.as_str() {
+        "expert" => {
+            anyhow::ensure!(
+                a.goal.is_none(),
+                "--goal applies to a policy, not the expert"
+            );
+            return Ok((Box::new(ExpertAgent::default()), None));
         }
+        "oracle" | "dropin" => (
+            crate::paths::existing(std::path::Path::new(ORACLE_WEIGHTS), "oracle weights")?,
+            if a.agent == "dropin" {
+                GoalArg::Vo
+            } else {
+                GoalArg::GpsCompass
+            },
+        ),
         folder => {
             let dir = crate::paths::existing(std::path::Path::new(folder), "policy weights folder")
-                .with_context(|| format!("--agent {folder}: not `expert`, `oracle` or a folder"))?;
-            let name = match crate::policy::config::PolicyMeta::load(&dir.join("policy.json"))?
+                .with_context(|| {
+                    format!("--agent {folder}: not `dropin`, `oracle`, `expert` or a folder")
+                })?;
+            let goal = match crate::policy::config::PolicyMeta::load(&dir.join("policy.json"))?
                 .goal_sensor
             {
-                crate::policy::config::GoalSensor::GpsCompass => "oracle",
+                crate::policy::config::GoalSensor::GpsCompass => GoalArg::GpsCompass,
             };
-            Ok(Box::new(PolicyAgent::load(&dir, name, deterministic)?))
+            (dir, goal)
+        }
+    };
+    let policy = PolicyAgent::load(&dir, "oracle", a.deterministic)?;
+    match a.goal.unwrap_or(default_goal) {
+        GoalArg::GpsCompass => Ok((Box::new(policy), None)),
+        GoalArg::Vo => {
+            let weights = crate::paths::existing(&a.vo, "VO weights")?;
+            let odometry = Odometry::load(&weights, a.vo_refine)?;
+            let name = if a.agent == "dropin" {
+                "dropin".to_string()
+            } else {
+                "policy+vo".to_string()
+            };
+            let vo = format!(
+                "{} + {} refinement iterations",
+                weights.display(),
+                a.vo_refine
+            );
+            let sensor = Box::new(VoGoalSensor::new(odometry));
+            Ok((
+                Box::new(policy.with_goal_source(GoalSource::Vo(sensor), &name)),
+                Some(vo),
+            ))
         }
     }
 }
 
 pub fn run(a: Args) -> Result<()> {
-    let mut agent = make_agent(&a.agent, a.deterministic)?;
+    let (mut agent, vo) = make_agent(&a)?;
     let sensors = Sensors::new(a.noise, a.denoise)?;
     let split = Split::from(a.split);
     let (set, source, label) = episode_set(
@@ -109,6 +169,7 @@ pub fn run(a: Args) -> Result<()> {
         source,
         episodes: set.episodes.len(),
         agent: agent.name(),
+        vo,
         noise: a.noise,
         denoise: a.denoise,
         deterministic: a.deterministic,

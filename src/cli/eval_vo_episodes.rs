@@ -83,6 +83,7 @@ pub fn run(o: Options) -> Result<()> {
         source: source.clone(),
         episodes: set.episodes.len(),
         agent: format!("expert driving, dead reckoning by {what}"),
+        vo: None,
         noise: Default::default(),
         denoise: None,
         deterministic: true,

@@ -12,7 +12,16 @@ use sim::render::CameraSpec;
 pub struct Observation<'a> {
     pub rgb: &'a [u8],
     pub depth_m: &'a [f32],
+    /// The frames of the agent's [`extra_cameras`](Agent::extra_cameras), in their order.
+    pub views: Vec<Frame<'a>>,
     pub proprio: Proprio,
+}
+
+/// One camera's frame.
+#[derive(Clone, Copy)]
+pub struct Frame<'a> {
+    pub rgb: &'a [u8],
+    pub depth_m: &'a [f32],
 }
 
 /// An agent run by [`evaluate`](super::run::evaluate) over a batch of environments ("slots").
@@ -21,6 +30,17 @@ pub trait Agent {
     fn name(&self) -> String;
     /// The camera it needs (resolution and field of view).
     fn camera(&self) -> CameraSpec;
+    /// Whether it reads the main camera's RGB (else sensor noise and denoising are applied to
+    /// its depth only: the RGB it never reads is left as rendered).
+    fn reads_rgb(&self) -> bool {
+        true
+    }
+    /// Further cameras on the same body (another resolution or field of view, e.g. the VO's),
+    /// rendered from the same pose at every step; their frames are read whole (RGB and depth)
+    /// and get the same sensor noise.
+    fn extra_cameras(&self) -> Vec<CameraSpec> {
+        vec![]
+    }
     /// True only for labelled baselines that read the true pose (the expert, the GPS+compass
     /// oracle): `act` then gets the environments.
     fn privileged(&self) -> bool;
@@ -52,6 +72,10 @@ impl Agent for ExpertAgent {
     /// The expert does not look; a small camera keeps the rendering cheap.
     fn camera(&self) -> CameraSpec {
         CameraSpec::new(64, 36)
+    }
+
+    fn reads_rgb(&self) -> bool {
+        false
     }
 
     fn privileged(&self) -> bool {

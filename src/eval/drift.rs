@@ -255,6 +255,7 @@ mod tests {
             source: "test".into(),
             episodes: n,
             agent: "x".into(),
+            vo: None,
             noise: Default::default(),
             denoise: None,
             deterministic: true,

@@ -2,7 +2,7 @@
 //! per step), each with its own seeds, so results are byte-identical whatever the batch size;
 //! each finished episode is appended to `partial.csv` at once, so a killed run resumes.
 
-use super::agent::{Agent, Observation};
+use super::agent::{Agent, Frame, Observation};
 use super::episodes::EpisodeSet;
 use super::report::{write_csv, EpisodeResult, CSV_HEADER};
 use super::sensors::Sensors;
@@ -23,6 +23,9 @@ pub struct EvalSettings {
     pub source: String,
     pub episodes: usize,
     pub agent: String,
+    /// The VO a GPS-free agent dead-reckons with (weights and refinement), when it has one.
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub vo: Option<String>,
     pub noise: super::sensors::NoiseSpec,
     pub denoise: Option<super::sensors::Denoise>,
     pub deterministic: bool,
@@ -49,6 +52,8 @@ struct Running {
     index: usize,
     collisions: usize,
     noise_rng: Rng,
+    /// One noise stream per extra view.
+    view_rngs: Vec<Rng>,
     /// True positions, only for the episodes that get a picture.
     path: Option<Vec<Vec3>>,
 }
@@ -76,6 +81,8 @@ pub fn evaluate(
         .collect();
     let mut todo = pending.into_iter();
     let cam = agent.camera();
+    let extra = agent.extra_cameras();
+    let reads_rgb = agent.reads_rgb();
     let config = EnvConfig {
         camera: cam.clone(),
         ..env_config.clone()
@@ -89,6 +96,9 @@ pub fn evaluate(
             index,
             collisions: 0,
             noise_rng: Rng::derive(seed, 0x0b5e),
+            view_rngs: (0..extra.len())
+                .map(|k| Rng::derive(seed, 0x0b5f + k as u64))
+                .collect(),
             path,
         };
         Ok((env, running))
@@ -106,45 +116,91 @@ pub fn evaluate(
         progress.finish(done.len());
         return finish(&opts.out, done);
     }
-    let mut batch = BatchEnv::new(envs);
-    let px = cam.width * cam.height;
-    // Noisy copies of the frames, only when there is sensor noise; else the agent reads the
-    // rendered buffers themselves.
-    let mut noisy = (!sensors.is_clean()).then(|| (batch.rgb.clone(), batch.depth_m.clone()));
+    let mut batch = BatchEnv::new(envs).with_views(extra.clone());
+    // Noisy copies of the frames (the main camera's, then each extra view's), only when there
+    // is sensor noise; else the agent reads the rendered buffers themselves.
+    let mut noisy = (!sensors.is_clean()).then(|| {
+        let mut frames = vec![(batch.rgb.clone(), batch.depth_m.clone())];
+        frames.extend(
+            batch
+                .views
+                .iter()
+                .map(|v| (v.rgb.clone(), v.depth_m.clone())),
+        );
+        frames
+    });
     // Running sums for the progress line (successes, SPL), not a pass over every result.
     let (mut successes, mut spl_sum) = (0usize, 0f64);
     for r in done.values() {
         (successes, spl_sum) = (successes + r.success as usize, spl_sum + r.spl as f64);
     }
     while slots.iter().any(Option::is_some) {
-        if let Some((rgb, depth)) = &mut noisy {
-            // Each slot from its own episode's noise stream.
-            rgb.copy_from_slice(&batch.rgb);
-            depth.copy_from_slice(&batch.depth_m);
-            for (i, s) in slots.iter_mut().enumerate() {
-                if let Some(r) = s {
-                    sensors.apply(
-                        &mut rgb[i * px * 3..(i + 1) * px * 3],
-                        &mut depth[i * px..(i + 1) * px],
-                        cam.width,
-                        cam.height,
-                        &mut r.noise_rng,
-                    );
+        if let Some(frames) = &mut noisy {
+            // Each slot from its own episode's noise streams.
+            for (k, (rgb, depth)) in frames.iter_mut().enumerate() {
+                let (c, src_rgb, src_depth) = match k {
+                    0 => (&cam, &batch.rgb, &batch.depth_m),
+                    _ => {
+                        let v = &batch.views[k - 1];
+                        (&v.camera, &v.rgb, &v.depth_m)
+                    }
+                };
+                rgb.copy_from_slice(src_rgb);
+                depth.copy_from_slice(src_depth);
+                let p = c.width * c.height;
+                for (i, s) in slots.iter_mut().enumerate() {
+                    if let Some(r) = s {
+                        let rng = match k {
+                            0 => &mut r.noise_rng,
+                            _ => &mut r.view_rngs[k - 1],
+                        };
+                        sensors.apply_to(
+                            (k > 0 || reads_rgb).then(|| &mut rgb[i * p * 3..(i + 1) * p * 3]),
+                            &mut depth[i * p..(i + 1) * p],
+                            c.width,
+                            c.height,
+                            rng,
+                        );
+                    }
                 }
             }
         }
-        let (rgb, depth) = match &noisy {
-            Some((r, d)) => (&r[..], &d[..]),
-            None => (&batch.rgb[..], &batch.depth_m[..]),
+        // (camera, rgb, depth) of the main camera and of every extra view, as the agent sees them.
+        let frames: Vec<(&sim::render::CameraSpec, &[u8], &[f32])> = match &noisy {
+            Some(f) => std::iter::once(&cam)
+                .chain(batch.views.iter().map(|v| &v.camera))
+                .zip(f)
+                .map(|(c, (r, d))| (c, &r[..], &d[..]))
+                .collect(),
+            None => std::iter::once((&cam, &batch.rgb[..], &batch.depth_m[..]))
+                .chain(
+                    batch
+                        .views
+                        .iter()
+                        .map(|v| (&v.camera, &v.rgb[..], &v.depth_m[..])),
+                )
+                .collect(),
+        };
+        let frame = |k: usize, i: usize| {
+            let (c, rgb, depth) = frames[k];
+            let p = c.width * c.height;
+            Frame {
+                rgb: &rgb[i * p * 3..(i + 1) * p * 3],
+                depth_m: &depth[i * p..(i + 1) * p],
+            }
         };
         let obs: Vec<Observation> = batch
             .envs
             .iter()
             .enumerate()
-            .map(|(i, e)| Observation {
-                rgb: &rgb[i * px * 3..(i + 1) * px * 3],
-                depth_m: &depth[i * px..(i + 1) * px],
-                proprio: e.proprio(),
+            .map(|(i, e)| {
+                let main = frame(0, i);
+                Observation {
+                    rgb: main.rgb,
+                    depth_m: main.depth_m,
+                    views: (1..frames.len()).map(|k| frame(k, i)).collect(),
+                    proprio: e.proprio(),
+                }
             })
             .collect();
         let active: Vec<bool> = slots.iter().map(Option::is_some).collect();

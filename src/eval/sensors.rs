@@ -104,21 +104,36 @@ impl Sensors {
 
     /// Corrupts (and denoises) one frame in place, drawing from `rng`.
     pub fn apply(&self, rgb: &mut [u8], depth_m: &mut [f32], w: usize, h: usize, rng: &mut Rng) {
-        if let Some(sigma) = self.spec.rgb_sigma {
-            rgb_gaussian(rgb, sigma, rng);
-        }
-        match self.denoise {
-            Some(Denoise::Gaussian) => {
-                rgb.copy_from_slice(&gaussian_blur_rgb(rgb, w, h, GAUSSIAN_SIGMA_PX))
+        self.apply_to(Some(rgb), depth_m, w, h, rng)
+    }
+
+    /// As [`apply`](Self::apply); `rgb` None for a reader of depth alone, whose RGB noise and
+    /// denoising would change nothing it sees (the depth noise then draws from `rng` first).
+    pub fn apply_to(
+        &self,
+        rgb: Option<&mut [u8]>,
+        depth_m: &mut [f32],
+        w: usize,
+        h: usize,
+        rng: &mut Rng,
+    ) {
+        if let Some(rgb) = rgb {
+            if let Some(sigma) = self.spec.rgb_sigma {
+                rgb_gaussian(rgb, sigma, rng);
             }
-            Some(Denoise::Bilateral) => rgb.copy_from_slice(&bilateral_rgb(
-                rgb,
-                w,
-                h,
-                BILATERAL_SPACE_PX,
-                BILATERAL_COLOR,
-            )),
-            None => {}
+            match self.denoise {
+                Some(Denoise::Gaussian) => {
+                    rgb.copy_from_slice(&gaussian_blur_rgb(rgb, w, h, GAUSSIAN_SIGMA_PX))
+                }
+                Some(Denoise::Bilateral) => rgb.copy_from_slice(&bilateral_rgb(
+                    rgb,
+                    w,
+                    h,
+                    BILATERAL_SPACE_PX,
+                    BILATERAL_COLOR,
+                )),
+                None => {}
+            }
         }
         if let Some(model) = &self.redwood {
             depth_m.copy_from_slice(&model.apply(depth_m, w, h, 1.0, rng));

@@ -1,9 +1,15 @@
 //! A trained policy as an evaluated agent: the weights folder `train-policy` writes (or the one
-//! shipped under `assets/policy/`), its goal sensor, one recurrent state per slot, actions
+//! shipped under `assets/policy/`), its goal input, one recurrent state per slot, actions
 //! sampled from the policy (the authors' evaluation) or its most likely one (`--deterministic`).
+//!
+//! The goal input comes from the true pose (the GPS+compass oracle, a labelled baseline) or from
+//! the VO's dead reckoning ([`GoalSource::Vo`], GPS-free: the agent is then not privileged and
+//! the evaluation never hands it the environments). A policy trained with GPS+compass and run
+//! with the VO's goal is the paper's drop-in agent (Table II, without fine-tuning).
 
 use super::config::{GoalSensor, PolicyMeta};
 use super::obs::{action_id, choose, goal_features, normalise_depth, StepTensors};
+use super::vo_goal::VoGoalSensor;
 use super::{PolicyNet, RecurrentState};
 use crate::eval::agent::{Agent, Observation};
 use anyhow::{Context, Result};
@@ -55,8 +61,17 @@ pub fn load_file(
     Ok((vm, net, meta))
 }
 
+/// Where the policy's goal input comes from at evaluation.
+pub enum GoalSource {
+    /// BASELINE with the true pose: habitat's `pointgoal_with_gps_compass`.
+    GpsCompass,
+    /// GPS-free: the static start goal dead-reckoned by the frozen VO.
+    Vo(Box<VoGoalSensor>),
+}
+
 pub struct PolicyAgent {
     net: PolicyNet,
+    source: GoalSource,
     meta: PolicyMeta,
     name: String,
     deterministic: bool,
@@ -72,8 +87,12 @@ impl PolicyAgent {
     pub fn load(dir: &Path, name: &str, deterministic: bool) -> Result<Self> {
         let dev = Device::Cpu;
         let (_, net, meta) = load(dir, &dev)?;
+        let source = match meta.goal_sensor {
+            GoalSensor::GpsCompass => GoalSource::GpsCompass,
+        };
         Ok(Self {
             net,
+            source,
             meta,
             name: name.to_string(),
             deterministic,
@@ -82,6 +101,14 @@ impl PolicyAgent {
             reset: vec![],
             rngs: vec![],
         })
+    }
+
+    /// The same policy with its goal input from `source` (e.g. the VO's for a policy trained
+    /// with GPS+compass: the drop-in agent).
+    pub fn with_goal_source(mut self, source: GoalSource, name: &str) -> Self {
+        self.source = source;
+        self.name = name.to_string();
+        self
     }
 
     /// Room for `slots` slots' reset flags and action samplers.
@@ -104,9 +131,22 @@ impl Agent for PolicyAgent {
         c
     }
 
+    /// The policy reads depth alone.
+    fn reads_rgb(&self) -> bool {
+        false
+    }
+
+    fn extra_cameras(&self) -> Vec<CameraSpec> {
+        match &self.source {
+            GoalSource::GpsCompass => vec![],
+            GoalSource::Vo(vo) => vec![vo.camera()],
+        }
+    }
+
     fn privileged(&self) -> bool {
-        match self.meta.goal_sensor {
-            GoalSensor::GpsCompass => true,
+        match &self.source {
+            GoalSource::GpsCompass => true,
+            GoalSource::Vo(_) => false,
         }
     }
 
@@ -114,6 +154,9 @@ impl Agent for PolicyAgent {
         self.grow(slot + 1);
         self.reset[slot] = true;
         self.rngs[slot] = Rng::derive(seed, 0xac7);
+        if let GoalSource::Vo(vo) = &mut self.source {
+            vo.reset(slot);
+        }
     }
 
     fn act(
@@ -134,15 +177,29 @@ impl Agent for PolicyAgent {
         let mut depth = vec![0f32; n * px];
         let mut goal = vec![0f32; n * 3];
         let mut prev = vec![0u32; n];
+        let polar: Vec<[f32; 2]> = match &mut self.source {
+            GoalSource::GpsCompass => {
+                let envs = envs.context("the GPS+compass oracle needs the true pose")?;
+                envs.iter()
+                    .take(n)
+                    .map(|e| e.oracle_pointgoal_with_gps_compass())
+                    .collect()
+            }
+            GoalSource::Vo(vo) => {
+                let frames: Vec<(&[u8], &[f32])> = obs
+                    .iter()
+                    .map(|o| {
+                        let f = o.views.first().context("the VO camera's frame")?;
+                        Ok((f.rgb, f.depth_m))
+                    })
+                    .collect::<Result<_>>()?;
+                let start: Vec<[f32; 2]> = obs.iter().map(|o| o.proprio.pointgoal).collect();
+                vo.goals(&frames, &start, active)?
+            }
+        };
         for (i, o) in obs.iter().enumerate() {
             normalise_depth(o.depth_m, &mut depth[i * px..(i + 1) * px]);
-            let g = match self.meta.goal_sensor {
-                GoalSensor::GpsCompass => {
-                    let envs = envs.context("the GPS+compass oracle needs the true pose")?;
-                    goal_features(envs[i].oracle_pointgoal_with_gps_compass())
-                }
-            };
-            goal[i * 3..i * 3 + 3].copy_from_slice(&g);
+            goal[i * 3..i * 3 + 3].copy_from_slice(&goal_features(polar[i]));
             prev[i] = action_id(o.proprio.prev_action);
         }
         let resets: Vec<f32> = (0..n).map(|i| self.reset[i] as u8 as f32).collect();
@@ -170,5 +227,91 @@ impl Agent for PolicyAgent {
             actions.push(Action::from_id(a as u8).expect("an action id"));
         }
         Ok(actions)
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use crate::eval::episodes::split_episodes;
+    use crate::eval::{evaluate, EpisodeSet, EvalSettings, RunOptions, Sensors};
+    use crate::vo::odometry::Odometry;
+    use sim::env::EnvConfig;
+    use sim::scene::apartment::Split;
+
+    /// Wraps an agent and fails the test if the evaluation ever hands it the environments (the
+    /// only way to the true pose).
+    struct NoTruePose(PolicyAgent, usize);
+
+    impl Agent for NoTruePose {
+        fn name(&self) -> String {
+            self.0.name()
+        }
+        fn camera(&self) -> CameraSpec {
+            self.0.camera()
+        }
+        fn reads_rgb(&self) -> bool {
+            self.0.reads_rgb()
+        }
+        fn extra_cameras(&self) -> Vec<CameraSpec> {
+            self.0.extra_cameras()
+        }
+        fn privileged(&self) -> bool {
+            self.0.privileged()
+        }
+        fn reset(&mut self, slot: usize, index: usize, seed: u64) {
+            self.0.reset(slot, index, seed)
+        }
+        fn act(
+            &mut self,
+            obs: &[Observation],
+            active: &[bool],
+            envs: Option<&[NavEnv]>,
+        ) -> Result<Vec<Action>> {
+            assert!(envs.is_none(), "a GPS-free agent was handed the true pose");
+            assert!(obs.iter().all(|o| o.views.len() == 1), "the VO's view");
+            self.1 += 1;
+            self.0.act(obs, active, None)
+        }
+    }
+
+    #[test]
+    fn the_drop_in_agent_runs_on_the_vo_without_the_true_pose() {
+        let root = Path::new(env!("CARGO_MANIFEST_DIR"));
+        let vo = Odometry::load(&root.join("assets/vo/cpu/model.safetensors"), 0).unwrap();
+        let policy = PolicyAgent::load(&root.join("assets/policy/oracle-cpu"), "oracle", true)
+            .unwrap()
+            .with_goal_source(GoalSource::Vo(Box::new(VoGoalSensor::new(vo))), "dropin");
+        assert!(!policy.privileged());
+        let eps = split_episodes(Split::Val, 2, 0, Some(1)).unwrap();
+        let set = EpisodeSet::new(eps, false, "val").unwrap();
+        let dir = tempfile::tempdir().unwrap();
+        let settings = EvalSettings {
+            source: "test".into(),
+            episodes: set.episodes.len(),
+            agent: "dropin".into(),
+            vo: Some("shipped, alone".into()),
+            noise: Default::default(),
+            denoise: None,
+            deterministic: true,
+            seed: 0,
+            actuation: "default".into(),
+        };
+        let mut agent = NoTruePose(policy, 0);
+        let results = evaluate(
+            &mut agent,
+            &set,
+            &EnvConfig::default(),
+            &Sensors::new(Default::default(), None).unwrap(),
+            &settings,
+            &RunOptions {
+                out: dir.path().to_path_buf(),
+                envs: 2,
+                pictures: 0,
+            },
+        )
+        .unwrap();
+        assert_eq!(results.len(), 2);
+        assert!(agent.1 > 0, "the agent acted");
     }
 }

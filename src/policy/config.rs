@@ -2,6 +2,7 @@
 //! weights (`policy.json`), which `uvonav eval --agent <folder>` reads back.
 
 use super::net::PolicyConfig;
+use crate::rl::replay::ReplayConfig;
 use crate::rl::update::UpdateConfig;
 use anyhow::{Context, Result};
 use serde::{Deserialize, Serialize};
@@ -48,6 +49,10 @@ pub struct Phase {
     pub lr: f64,
     pub lr_end: f64,
     pub update: UpdateConfig,
+    /// DAgger's aggregated dataset (`rl::replay`): past rollouts learned from again by
+    /// imitation after each update. Absent: the update learns from the latest rollout only.
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub replay: Option<ReplayConfig>,
 }
 
 #[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
@@ -117,6 +122,20 @@ impl TrainPolicyConfig {
                 "phase '{}': minibatches must be in 1..=envs (sequences are split by environment)",
                 p.name
             );
+            if let Some(r) = &p.replay {
+                let rollout = self.train.envs * self.train.rollout_steps;
+                anyhow::ensure!(
+                    r.capacity_frames >= rollout,
+                    "phase '{}': replay.capacity_frames = {} holds less than one rollout ({rollout} frames)",
+                    p.name,
+                    r.capacity_frames
+                );
+                anyhow::ensure!(
+                    p.update.imitation_weight > 0.0,
+                    "phase '{}': a replay is learned from by imitation; set update.imitation_weight > 0",
+                    p.name
+                );
+            }
         }
         Ok(())
     }

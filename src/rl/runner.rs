@@ -8,6 +8,7 @@
 //! labelled GPS+compass baseline (the oracle), and nothing it trains is GPS-free.
 
 use super::gae::{gae, Rollout};
+use super::replay::Replay;
 use super::run_folder::{plot_curves, read_rows, Folder, Row, TrainState, CSV_HEADER};
 use super::storage::RolloutStorage;
 use super::update::{update, Targets, UpdateStats};
@@ -286,6 +287,10 @@ pub fn train(cfg: &TrainPolicyConfig, out: &Path) -> Result<TrainState> {
     let mut rec = RecurrentState::zeros(&cfg.net, n, &dev)?;
     let mut done_before = vec![true; n];
     let mut storage = RolloutStorage::new(t_len, n, px);
+    // DAgger's aggregated dataset, made when a phase first asks for one (memory only: a resumed
+    // run starts it empty), and the rollout a stored one is unpacked into.
+    let mut replay: Option<Replay> = None;
+    let mut replayed = RolloutStorage::new(t_len, n, px);
     let mut finished: VecDeque<Finished> = VecDeque::new();
     let total = cfg.total_frames();
     let mut progress = Progress::resumed("frames", total as usize, state.frames as usize);
@@ -417,6 +422,47 @@ pub fn train(cfg: &TrainPolicyConfig, out: &Path) -> Result<TrainState> {
             &mut rng,
             &dev,
         )?;
+        if let Some(rc) = &phase.replay {
+            let buffer = match &mut replay {
+                Some(b) if b.capacity() == (rc.capacity_frames / (n * t_len)).max(1) => b,
+                _ => {
+                    let b = Replay::new(rc.capacity_frames, n * t_len);
+                    eprintln!(
+                        "train-policy: phase '{}' keeps up to {} rollouts ({} frames, {:.1} GB) for imitation",
+                        phase.name,
+                        b.capacity(),
+                        b.capacity() * n * t_len,
+                        (b.capacity() * n * t_len * px * 2) as f64 / 1e9
+                    );
+                    replay.insert(b)
+                }
+            };
+            buffer.push(&storage);
+            let imitation_only = super::update::UpdateConfig {
+                epochs: 1,
+                ppo_weight: 0.0,
+                value_coef: 0.0,
+                entropy_coef: 0.0,
+                ..phase.update.clone()
+            };
+            let zeros = Targets {
+                advantages: vec![vec![0.0; n]; t_len],
+                returns: vec![vec![0.0; n]; t_len],
+            };
+            for _ in 0..rc.rollouts_per_update {
+                buffer.draw_into(&mut rng, &mut replayed);
+                update(
+                    &net,
+                    &mut opt,
+                    lr,
+                    &imitation_only,
+                    &replayed,
+                    &zeros,
+                    &mut rng,
+                    &dev,
+                )?;
+            }
+        }
         let times = (rollout_s, update_t0.elapsed().as_secs_f64());
         state.updates += 1;
         state.frames += (n * t_len) as u64;

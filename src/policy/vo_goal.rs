@@ -1,0 +1,186 @@
+//! The GPS-free goal sensor (the paper's eq. 1): the frozen stage-I VO estimates each step's
+//! motion from the last two RGB-D frames, and the static start-relative goal is dead-reckoned
+//! through those motions, `goal <- R(dyaw)^-1 (goal - [dx, dz])`. Nothing here reads the true
+//! pose: the inputs are the VO camera's frames and the pointgoal given once at the start.
+
+use crate::eval::drift::goal_point;
+use crate::se2::{Motion, Pose2};
+use crate::vo::odometry::Odometry;
+use anyhow::Result;
+use rayon::prelude::*;
+use sim::render::CameraSpec;
+
+/// The goal (x right, z back, metres) of the agent's frame as the pointgoal (rho m, phi rad,
+/// phi > 0 left) that the GPS+compass sensor would give.
+pub fn polar_of((x, z): (f32, f32)) -> [f32; 2] {
+    [x.hypot(z), (-x).atan2(-z)]
+}
+
+/// One episode's dead reckoning: the estimated pose in the start frame and the goal there.
+#[derive(Clone, Debug, Default)]
+pub struct DeadReckonedGoal {
+    /// The goal in the start frame, set from the static pointgoal at the first step.
+    goal: Option<(f32, f32)>,
+    pose: Pose2,
+}
+
+impl DeadReckonedGoal {
+    /// The pointgoal relative to the estimated pose: `start_pointgoal` is read once, at the first
+    /// call of the episode; `motion` is the step's estimated motion (None at the first step).
+    pub fn step(&mut self, start_pointgoal: [f32; 2], motion: Option<Motion>) -> [f32; 2] {
+        let goal = *self.goal.get_or_insert_with(|| goal_point(start_pointgoal));
+        if let Some(m) = motion {
+            self.pose = self.pose.compose(m);
+        }
+        let rel = self.pose.relative(&Pose2::new(goal.0, goal.1, 0.0));
+        polar_of((rel.dx, rel.dz))
+    }
+}
+
+/// The VO goal sensor of a batch of slots.
+pub struct VoGoalSensor {
+    odometry: Odometry,
+    slots: Vec<Slot>,
+}
+
+#[derive(Default)]
+struct Slot {
+    goal: DeadReckonedGoal,
+    prev_cues: Option<Vec<f32>>,
+}
+
+impl VoGoalSensor {
+    pub fn new(odometry: Odometry) -> Self {
+        Self {
+            odometry,
+            slots: vec![],
+        }
+    }
+
+    /// The VO's camera: the frames [`goals`](Self::goals) takes come from it.
+    pub fn camera(&self) -> CameraSpec {
+        self.odometry.camera()
+    }
+
+    /// A new episode starts in `slot`.
+    pub fn reset(&mut self, slot: usize) {
+        if self.slots.len() <= slot {
+            self.slots.resize_with(slot + 1, Slot::default);
+        }
+        self.slots[slot] = Slot::default();
+    }
+
+    /// The dead-reckoned pointgoal of every slot: `frames[i]` is slot i's VO-camera frame (RGB,
+    /// depth in metres), `start_goals[i]` its static pointgoal; inactive slots get [0, 0] and
+    /// keep their state. The motions of all slots with a previous frame run as one VO batch.
+    pub fn goals(
+        &mut self,
+        frames: &[(&[u8], &[f32])],
+        start_goals: &[[f32; 2]],
+        active: &[bool],
+    ) -> Result<Vec<[f32; 2]>> {
+        let n = frames.len();
+        if self.slots.len() < n {
+            self.slots.resize_with(n, Slot::default);
+        }
+        let odo = &self.odometry;
+        let mut cues: Vec<Option<Vec<f32>>> = frames
+            .par_iter()
+            .zip(active)
+            .map(|((rgb, depth), &on)| on.then(|| odo.cues(rgb, depth)))
+            .collect();
+        let with_prev: Vec<usize> = (0..n)
+            .filter(|&i| active[i] && self.slots[i].prev_cues.is_some())
+            .collect();
+        let pairs: Vec<(&[f32], &[f32])> = with_prev
+            .iter()
+            .map(|&i| {
+                (
+                    self.slots[i].prev_cues.as_deref().expect("filtered"),
+                    cues[i].as_deref().expect("active"),
+                )
+            })
+            .collect();
+        let motions = odo.estimate(&pairs)?;
+        let mut motion_of = vec![None; n];
+        for (&i, m) in with_prev.iter().zip(motions) {
+            motion_of[i] = Some(m);
+        }
+        let mut out = vec![[0.0; 2]; n];
+        for i in 0..n {
+            if !active[i] {
+                continue;
+            }
+            let s = &mut self.slots[i];
+            out[i] = s.goal.step(start_goals[i], motion_of[i]);
+            s.prev_cues = cues[i].take();
+        }
+        Ok(out)
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use crate::eval::episodes::split_episodes;
+    use crate::eval::EpisodeSet;
+    use sim::agent::Action;
+    use sim::env::{EnvConfig, NavEnv};
+    use sim::scene::apartment::Split;
+
+    #[test]
+    fn polar_of_inverts_goal_point() {
+        for polar in [[2.0, 0.3], [5.0, -2.5], [0.7, 3.0], [1.0, 0.0]] {
+            let back = polar_of(goal_point(polar));
+            assert!((back[0] - polar[0]).abs() < 1e-5, "{back:?} vs {polar:?}");
+            assert!((back[1] - polar[1]).abs() < 1e-5, "{back:?} vs {polar:?}");
+        }
+    }
+
+    #[test]
+    fn fed_the_true_motions_the_dead_reckoned_goal_is_the_true_relative_goal() {
+        let eps = split_episodes(Split::Val, 2, 5, Some(1)).unwrap();
+        let set = EpisodeSet::new(eps, false, "val").unwrap();
+        let ep = &set.episodes[0];
+        let cfg = EnvConfig {
+            camera: CameraSpec::new(8, 8),
+            ..EnvConfig::default()
+        };
+        let mut env = NavEnv::new(set.scenes[&ep.scene_id].clone(), cfg, ep, 11).unwrap();
+        let start_goal = env.proprio().pointgoal;
+        let mut dr = DeadReckonedGoal::default();
+        let pose = |e: &NavEnv| {
+            let s = e.true_state();
+            Pose2::new(s.position.x, s.position.z, s.yaw_rad)
+        };
+        let mut prev = pose(&env);
+        let mut motion = None;
+        let actions = [
+            Action::MoveForward,
+            Action::TurnLeft,
+            Action::MoveForward,
+            Action::MoveForward,
+            Action::TurnRight,
+            Action::TurnRight,
+            Action::MoveForward,
+        ];
+        for k in 0..40 {
+            // Privileged in this test only: the truth the dead reckoning is checked against.
+            let truth = env.oracle_pointgoal_with_gps_compass();
+            let got = dr.step(start_goal, motion);
+            assert!(
+                (got[0] - truth[0]).abs() < 1e-3,
+                "step {k}: {got:?} vs {truth:?}"
+            );
+            let dphi = sim::agent::wrap_angle(got[1] - truth[1]);
+            assert!(dphi.abs() < 1e-3, "step {k}: {got:?} vs {truth:?}");
+            let out = env.step(actions[k % actions.len()]);
+            if out.done() {
+                break;
+            }
+            let now = pose(&env);
+            motion = Some(prev.relative(&now));
+            prev = now;
+        }
+    }
+}
