@@ -78,7 +78,7 @@ fn shipped_weights_configs_load() {
 }
 
 /// The policy configs: every file parses and validates, round-trips, and names the goal sensor
-/// (only the GPS+compass oracle exists yet: its files say "oracle").
+/// (GPS+compass runs are the oracle and say so; the GPS-free ones fine-tune from weights).
 #[test]
 fn every_policy_config_loads_and_round_trips() {
     use uvonav::policy::config::{GoalSensor, TrainPolicyConfig};
@@ -94,6 +94,11 @@ fn every_policy_config_loads_and_round_trips() {
             assert!(
                 name.contains("oracle") || name == "paper.toml",
                 "{name}: a GPS+compass run must say it is the oracle"
+            );
+        } else {
+            assert!(
+                c.train.vo.is_some() && c.train.init.is_some(),
+                "{name}: a GPS-free run names its VO and its initial weights"
             );
         }
         n += 1;

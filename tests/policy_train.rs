@@ -173,4 +173,74 @@ fn a_killed_run_resumes_and_its_folder_evaluates_deterministically() {
         std::fs::read(o.join("episodes.csv")).unwrap()
     };
     assert_eq!(eval("a"), eval("b"));
+
+    // `finetune` refuses a GPS+compass config, then fine-tunes the run GPS-free: the shipped
+    // VO's dead-reckoned goal, the visual encoder frozen; the folder evaluates as `gps-free`.
+    std::fs::write(&cfg, TINY).unwrap();
+    let out = uvonav()
+        .args(["--quiet", "finetune", "--config"])
+        .arg(&cfg)
+        .output()
+        .unwrap();
+    assert!(!out.status.success());
+    assert!(String::from_utf8_lossy(&out.stderr).contains("GPS-free"));
+    let root = Path::new(env!("CARGO_MANIFEST_DIR"));
+    let phases = TINY.find("[[phase]]").unwrap();
+    let ft = TINY[..phases].replace("goal_sensor = \"gps-compass\"", "goal_sensor = \"vo\"")
+        + &format!(
+            "init = {:?}\n[train.vo]\nweights = {:?}\nrefine = 0\n\n",
+            run.join("model.safetensors"),
+            root.join("assets/vo/cpu/model.safetensors")
+        )
+        + r#"[[phase]]
+name = "finetune"
+frames = 32
+expert_share_start = 0.0
+expert_share_end = 0.0
+lr = 2.5e-4
+lr_end = 0.0
+[phase.update]
+epochs = 2
+minibatches = 2
+max_grad_norm = 0.5
+clip = 0.2
+value_coef = 0.5
+entropy_coef = 0.01
+ppo_weight = 1.0
+imitation_weight = 0.0
+freeze_visual = true
+"#;
+    let ft_cfg = tmp.path().join("ft.toml");
+    std::fs::write(&ft_cfg, ft).unwrap();
+    let ft_run = tmp.path().join("ft");
+    let out = uvonav()
+        .args(["--quiet", "finetune", "--config"])
+        .arg(&ft_cfg)
+        .arg("--out")
+        .arg(&ft_run)
+        .output()
+        .unwrap();
+    assert!(
+        out.status.success(),
+        "{}",
+        String::from_utf8_lossy(&out.stderr)
+    );
+    assert!(String::from_utf8_lossy(&out.stdout).starts_with("finetune: 2 updates"));
+    let meta = std::fs::read_to_string(ft_run.join("policy.json")).unwrap();
+    assert!(meta.contains("\"goal_sensor\": \"vo\""), "{meta}");
+    let o = tmp.path().join("ft-eval");
+    let out = uvonav()
+        .args(["--quiet", "eval", "--agent"])
+        .arg(&ft_run)
+        .args(["--limit", "2", "--envs", "2", "--vo-refine", "0", "--out"])
+        .arg(&o)
+        .output()
+        .unwrap();
+    let stdout = String::from_utf8_lossy(&out.stdout);
+    assert!(
+        out.status.success(),
+        "{}",
+        String::from_utf8_lossy(&out.stderr)
+    );
+    assert!(stdout.starts_with("eval val gps-free: SR "), "{stdout}");
 }

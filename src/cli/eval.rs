@@ -123,20 +123,29 @@ fn make_agent(a: &Args) -> Result<(Box<dyn Agent>, Option<String>)> {
                 .goal_sensor
             {
                 crate::policy::config::GoalSensor::GpsCompass => GoalArg::GpsCompass,
+                crate::policy::config::GoalSensor::Vo => GoalArg::Vo,
             };
             (dir, goal)
         }
     };
     let policy = PolicyAgent::load(&dir, "oracle", a.deterministic)?;
+    let trained_on_vo = default_goal == GoalArg::Vo && a.agent != "dropin";
     match a.goal.unwrap_or(default_goal) {
-        GoalArg::GpsCompass => Ok((Box::new(policy), None)),
+        GoalArg::GpsCompass if default_goal == GoalArg::GpsCompass => Ok((Box::new(policy), None)),
+        // BASELINE: a GPS-free policy handed the true pose's goal.
+        GoalArg::GpsCompass => Ok((
+            Box::new(policy.with_goal_source(GoalSource::GpsCompass, "policy+gps-compass")),
+            None,
+        )),
         GoalArg::Vo => {
             let weights = crate::paths::existing(&a.vo, "VO weights")?;
             let odometry = Odometry::load(&weights, a.vo_refine)?;
             let name = if a.agent == "dropin" {
-                "dropin".to_string()
+                "dropin"
+            } else if trained_on_vo {
+                "gps-free"
             } else {
-                "policy+vo".to_string()
+                "policy+vo"
             };
             let vo = format!(
                 "{} + {} refinement iterations",
@@ -145,7 +154,7 @@ fn make_agent(a: &Args) -> Result<(Box<dyn Agent>, Option<String>)> {
             );
             let sensor = Box::new(VoGoalSensor::new(odometry));
             Ok((
-                Box::new(policy.with_goal_source(GoalSource::Vo(sensor), &name)),
+                Box::new(policy.with_goal_source(GoalSource::Vo(sensor), name)),
                 Some(vo),
             ))
         }

@@ -48,6 +48,10 @@ enum Command {
     /// Navigation: train a policy from a TOML config (imitation of the expert, then PPO);
     /// resumes a run found in its folder.
     TrainPolicy(train_policy::Args),
+    /// Stage II: fine-tune a GPS+compass policy GPS-free (the frozen VO's dead-reckoned goal,
+    /// PPO) from a TOML config (`configs/policy/finetune-cpu.toml`); resumes a run found in
+    /// its folder.
+    Finetune(train_policy::FinetuneArgs),
     /// Navigation: a train-policy run as a compact folder to ship (f16 weights, config, curves).
     ExportPolicy(train_policy::ExportArgs),
     /// Navigation: an agent over PointNav episodes; success rate, SPL, SoftSPL, pictures.
@@ -73,6 +77,7 @@ pub fn run() -> Result<()> {
         Command::TrainVo(a) => train_vo::run(a),
         Command::TrainPolicy(a) => train_policy::run(a),
         Command::ExportPolicy(a) => train_policy::export(a),
+        Command::Finetune(a) => train_policy::finetune(a),
         Command::Eval(a) => eval::run(a),
         Command::EvalVo(a) => eval_vo::run(a),
         Command::ExportVo(a) => export_vo::run(a),

@@ -2,7 +2,7 @@
 //! run folder that resumes when the command is run again; `uvonav export-policy` turns a run into
 //! a compact folder to ship (f16 weights, config, curves).
 
-use crate::policy::config::TrainPolicyConfig;
+use crate::policy::config::{GoalSensor, TrainPolicyConfig};
 use anyhow::{Context, Result};
 use clap::Parser;
 use std::path::PathBuf;
@@ -20,17 +20,51 @@ pub struct Args {
 pub fn run(a: Args) -> Result<()> {
     let path = crate::paths::existing(&a.config, "policy config")?;
     let cfg = TrainPolicyConfig::load(&path)?;
+    train(&path, &cfg, a.out, "train-policy")
+}
+
+#[derive(Parser)]
+pub struct FinetuneArgs {
+    /// The fine-tuning config (`goal_sensor = "vo"` and `train.init`).
+    #[arg(long, default_value = "configs/policy/finetune-cpu.toml")]
+    config: PathBuf,
+    /// Run folder (default: out/policy/<config name>); an existing run there resumes.
+    #[arg(long)]
+    out: Option<PathBuf>,
+}
+
+/// `uvonav finetune`: a train-policy run that must be GPS-free and start from trained weights.
+pub fn finetune(a: FinetuneArgs) -> Result<()> {
+    let path = crate::paths::existing(&a.config, "fine-tuning config")?;
+    let cfg = TrainPolicyConfig::load(&path)?;
+    anyhow::ensure!(
+        cfg.train.goal_sensor == GoalSensor::Vo,
+        "{}: fine-tuning is GPS-free: set train.goal_sensor = \"vo\" (train-policy runs the others)",
+        path.display()
+    );
+    anyhow::ensure!(
+        cfg.train.init.is_some(),
+        "{}: fine-tuning starts from trained weights: set train.init (e.g. the oracle's)",
+        path.display()
+    );
+    train(&path, &cfg, a.out, "finetune")
+}
+
+fn train(
+    path: &std::path::Path,
+    cfg: &TrainPolicyConfig,
+    out: Option<PathBuf>,
+    what: &str,
+) -> Result<()> {
     let stem = path
         .file_stem()
         .and_then(|s| s.to_str())
         .unwrap_or("policy")
         .to_string();
-    let out = a
-        .out
-        .unwrap_or_else(|| PathBuf::from("out/policy").join(stem));
-    let s = crate::rl::runner::train(&cfg, &out)?;
+    let out = out.unwrap_or_else(|| PathBuf::from("out/policy").join(stem));
+    let s = crate::rl::runner::train(cfg, &out)?;
     println!(
-        "train-policy: {} updates, {} frames, {} episodes in {:.0} s; weights in {}",
+        "{what}: {} updates, {} frames, {} episodes in {:.0} s; weights in {}",
         s.updates,
         s.frames,
         s.episodes,

@@ -89,6 +89,15 @@ impl PolicyAgent {
         let (_, net, meta) = load(dir, &dev)?;
         let source = match meta.goal_sensor {
             GoalSensor::GpsCompass => GoalSource::GpsCompass,
+            GoalSensor::Vo => {
+                let v = meta
+                    .vo
+                    .as_ref()
+                    .context("policy.json of a GPS-free policy names its VO")?;
+                let weights = crate::paths::existing(&v.weights, "the policy's VO weights")?;
+                let odometry = crate::vo::odometry::Odometry::load(&weights, v.refine)?;
+                GoalSource::Vo(Box::new(VoGoalSensor::new(odometry)))
+            }
         };
         Ok(Self {
             net,

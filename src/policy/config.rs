@@ -15,6 +15,19 @@ pub enum GoalSensor {
     /// the current true pose (the paper's Table II row 0).
     #[serde(rename = "gps-compass")]
     GpsCompass,
+    /// GPS-free: the static start goal dead-reckoned by the frozen stage-I VO (`train.vo`).
+    #[serde(rename = "vo")]
+    Vo,
+}
+
+/// `[train.vo]`: the frozen stage-I VO of a GPS-free run.
+#[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct VoSection {
+    /// Weights file or folder (`assets/vo/cpu/model.safetensors`).
+    pub weights: std::path::PathBuf,
+    /// Test-time refinement iterations per step (0: the network alone, the fast choice).
+    pub refine: usize,
 }
 
 /// The environments a run trains in.
@@ -73,6 +86,9 @@ pub struct TrainSection {
     /// `phase-dagger.safetensors`) instead of the seeded initialisation.
     #[serde(default, skip_serializing_if = "Option::is_none")]
     pub init: Option<std::path::PathBuf>,
+    /// The VO of `goal_sensor = "vo"`.
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub vo: Option<VoSection>,
 }
 
 #[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
@@ -106,6 +122,15 @@ impl TrainPolicyConfig {
             self.train.checkpoint_every >= 1,
             "train.checkpoint_every must be at least 1"
         );
+        match (self.train.goal_sensor, &self.train.vo) {
+            (GoalSensor::Vo, None) => {
+                anyhow::bail!("goal_sensor = \"vo\" needs a [train.vo] section")
+            }
+            (GoalSensor::GpsCompass, Some(_)) => {
+                anyhow::bail!("[train.vo] is for goal_sensor = \"vo\" only")
+            }
+            _ => {}
+        }
         for p in &self.phase {
             for (k, v) in [
                 ("expert_share_start", p.expert_share_start),
@@ -173,6 +198,9 @@ pub struct PolicyMeta {
     pub hfov_deg: f32,
     /// Frames trained on, those of the run its `train.init` weights came from included.
     pub frames: u64,
+    /// The VO a GPS-free policy was trained with.
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub vo: Option<VoSection>,
 }
 
 impl PolicyMeta {

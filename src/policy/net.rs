@@ -202,9 +202,26 @@ impl PolicyNet {
 
     /// Runs T steps of B environments from `state`.
     pub fn forward(&self, x: &PolicyInput, state: &RecurrentState) -> Result<PolicyOutput> {
+        self.forward_with(x, state, false)
+    }
+
+    /// As [`forward`](Self::forward); `freeze_visual` cuts the visual encoder out of the graph
+    /// (its parameters then get no gradient).
+    pub fn forward_with(
+        &self,
+        x: &PolicyInput,
+        state: &RecurrentState,
+        freeze_visual: bool,
+    ) -> Result<PolicyOutput> {
         let (t, b) = x.resets.dims2()?;
+        let visual = self.visual_features(x.depth)?;
+        let visual = if freeze_visual {
+            visual.detach()
+        } else {
+            visual
+        };
         let mut feats = vec![
-            self.visual_features(x.depth)?,
+            visual,
             self.goal.forward(x.goal)?,
             self.action.forward(x.prev_action)?,
         ];

@@ -17,8 +17,10 @@ use crate::nn::init::SeededVarMap;
 use crate::nn::io::named_vars;
 use crate::policy::config::{GoalSensor, PolicyMeta, TrainPolicyConfig};
 use crate::policy::obs::{action_id, choose, goal_features, normalise_depth, StepTensors};
+use crate::policy::vo_goal::VoGoalSensor;
 use crate::policy::{PolicyNet, RecurrentState};
 use crate::progress::Progress;
+use crate::vo::odometry::Odometry;
 use crate::vo::optim::{Optimizer, OptimizerKind};
 use anyhow::{bail, Context, Result};
 use candle_core::{DType, Device, Tensor};
@@ -59,10 +61,20 @@ struct Envs<'a> {
     rng: Rng,
     seed: u64,
     started: u64,
+    /// The GPS-free goal sensor (`goal_sensor = "vo"`) and each environment's current goal
+    /// from it (rho, phi), updated once per step from the VO camera's view.
+    vo: Option<VoGoalSensor>,
+    vo_goal: Vec<[f32; 2]>,
 }
 
 impl<'a> Envs<'a> {
-    fn new(set: &'a EpisodeSet, config: EnvConfig, n: usize, seed: u64) -> Result<Self> {
+    fn new(
+        set: &'a EpisodeSet,
+        config: EnvConfig,
+        n: usize,
+        seed: u64,
+        vo: Option<VoGoalSensor>,
+    ) -> Result<Self> {
         let mut rng = Rng::derive(seed, 0xe915);
         let mut started = 0;
         let mut envs = Vec::with_capacity(n);
@@ -70,15 +82,56 @@ impl<'a> Envs<'a> {
             envs.push(Self::draw(set, &config, &mut rng, seed, started)?);
             started += 1;
         }
-        Ok(Self {
+        let views = vo.iter().map(|v| v.camera()).collect();
+        let mut envs = Self {
             set,
             config,
-            batch: BatchEnv::new(envs),
+            batch: BatchEnv::new(envs).with_views(views),
             reward_sum: vec![0.0; n],
             rng,
             seed,
             started,
-        })
+            vo,
+            vo_goal: vec![[0.0; 2]; n],
+        };
+        if let Some(vo) = &mut envs.vo {
+            for i in 0..n {
+                vo.reset(i);
+            }
+        }
+        envs.update_vo_goals(&vec![true; n])?;
+        Ok(envs)
+    }
+
+    /// Moves the VO goal of the environments `active` on by their latest frames (a first frame
+    /// gives the static start goal). Nothing without a VO goal sensor.
+    fn update_vo_goals(&mut self, active: &[bool]) -> Result<()> {
+        let Some(vo) = &mut self.vo else {
+            return Ok(());
+        };
+        let v = &self.batch.views[0];
+        let p = v.camera.width * v.camera.height;
+        let frames: Vec<(&[u8], &[f32])> = (0..self.batch.envs.len())
+            .map(|i| {
+                (
+                    &v.rgb[i * p * 3..(i + 1) * p * 3],
+                    &v.depth_m[i * p..(i + 1) * p],
+                )
+            })
+            .collect();
+        let start: Vec<[f32; 2]> = self
+            .batch
+            .envs
+            .iter()
+            .map(|e| e.proprio().pointgoal)
+            .collect();
+        let goals = vo.goals(&frames, &start, active)?;
+        for (i, g) in goals.into_iter().enumerate() {
+            if active[i] {
+                self.vo_goal[i] = g;
+            }
+        }
+        Ok(())
     }
 
     fn draw(
@@ -109,14 +162,23 @@ impl<'a> Envs<'a> {
         self.started += 1;
         self.batch.replace(i, env);
         self.reward_sum[i] = 0.0;
+        if let Some(vo) = &mut self.vo {
+            vo.reset(i);
+            let only: Vec<bool> = (0..self.batch.envs.len()).map(|k| k == i).collect();
+            self.update_vo_goals(&only)?;
+        }
         Ok(())
     }
 }
 
-/// The goal input of environment `e` for the run's goal sensor.
-fn goal_of(sensor: GoalSensor, e: &NavEnv) -> [f32; 3] {
+/// The goal input of environment `i` for the run's goal sensor.
+fn goal_of(sensor: GoalSensor, envs: &Envs, i: usize) -> [f32; 3] {
     match sensor {
-        GoalSensor::GpsCompass => goal_features(e.oracle_pointgoal_with_gps_compass()),
+        // BASELINE with the true pose (the oracle being trained).
+        GoalSensor::GpsCompass => {
+            goal_features(envs.batch.envs[i].oracle_pointgoal_with_gps_compass())
+        }
+        GoalSensor::Vo => goal_features(envs.vo_goal[i]),
     }
 }
 
@@ -136,7 +198,7 @@ fn observe(
             &envs.batch.depth_m[i * px..(i + 1) * px],
             &mut depth[k * px..(k + 1) * px],
         );
-        goal[k * 3..k * 3 + 3].copy_from_slice(&goal_of(sensor, e));
+        goal[k * 3..k * 3 + 3].copy_from_slice(&goal_of(sensor, envs, i));
         prev[k] = action_id(e.proprio().prev_action);
     }
 }
@@ -231,6 +293,7 @@ pub fn train(cfg: &TrainPolicyConfig, out: &Path) -> Result<TrainState> {
         goal_sensor: cfg.train.goal_sensor,
         hfov_deg: cfg.env.hfov_deg,
         frames: init_frames,
+        vo: cfg.train.vo.clone(),
     };
     let vm = VarMap::new();
     let vb = VarBuilder::from_backend(
@@ -276,11 +339,24 @@ pub fn train(cfg: &TrainPolicyConfig, out: &Path) -> Result<TrainState> {
     let (n, t_len) = (cfg.train.envs, cfg.train.rollout_steps);
     let px = camera.width * camera.height;
     // Environments restart with fresh episodes on resume, drawn from a seed of the update.
+    let vo = match (&cfg.train.goal_sensor, &cfg.train.vo) {
+        (GoalSensor::Vo, Some(v)) => {
+            let weights = crate::paths::existing(&v.weights, "train.vo weights")?;
+            eprintln!(
+                "train-policy: GPS-free goal from the VO {} ({} refinement iterations)",
+                weights.display(),
+                v.refine
+            );
+            Some(VoGoalSensor::new(Odometry::load(&weights, v.refine)?))
+        }
+        _ => None,
+    };
     let mut envs = Envs::new(
         &set,
         env_config,
         n,
         Rng::derive(cfg.train.seed, 0x7a11 + state.updates).next_u64(),
+        vo,
     )?;
     let expert = ShortestPathFollower::default();
     let sensor = cfg.train.goal_sensor;
@@ -347,6 +423,7 @@ pub fn train(cfg: &TrainPolicyConfig, out: &Path) -> Result<TrainState> {
                 actions.push(Action::from_id(act as u8).expect("an action id"));
             }
             let outs = envs.batch.step(&actions);
+            envs.update_vo_goals(&vec![true; n])?;
             let mut truncated = vec![];
             for (i, o) in outs.iter().enumerate() {
                 let o: &StepOutcome = o.as_ref().expect("every slot runs an episode");

@@ -33,6 +33,10 @@ pub struct UpdateConfig {
     pub ppo_weight: f64,
     /// Weight of the cross-entropy against the expert's actions (0: pure PPO).
     pub imitation_weight: f64,
+    /// The visual encoder (up to F_v) gets no gradient: stage II of the authors' code, where
+    /// fine-tuning trains the recurrent part and the heads only.
+    #[serde(default, skip_serializing_if = "std::ops::Not::not")]
+    pub freeze_visual: bool,
 }
 
 impl Default for UpdateConfig {
@@ -47,6 +51,7 @@ impl Default for UpdateConfig {
             entropy_coef: 0.01,
             ppo_weight: 1.0,
             imitation_weight: 0.0,
+            freeze_visual: false,
         }
     }
 }
@@ -111,7 +116,7 @@ pub fn update(
                 .collect();
             let resets = Tensor::from_vec(resets, (t_len, m), dev)?;
             let state = rollout.start_state_of(envs)?;
-            let out = net.forward(
+            let out = net.forward_with(
                 &PolicyInput {
                     depth: &depth,
                     goal: &goal,
@@ -120,6 +125,7 @@ pub fn update(
                     aim: None,
                 },
                 &state,
+                cfg.freeze_visual,
             )?;
             let logits = out.logits.reshape((t_len * m, ()))?;
             let values = out.values.reshape(t_len * m)?;
@@ -294,6 +300,54 @@ mod tests {
     }
 
     /// The clip: after `clip_grad_norm` the gradient's global norm is the limit.
+    #[test]
+    fn a_frozen_visual_encoder_keeps_its_weights_while_the_rest_learns() {
+        let (vm, net) = tiny_net();
+        let (st, tg) = rollout(&net);
+        let mut opt = Optimizer::new(
+            crate::vo::optim::OptimizerKind::Adam,
+            crate::nn::io::named_vars(&vm),
+        )
+        .unwrap();
+        let snapshot = || -> std::collections::BTreeMap<String, Vec<f32>> {
+            vm.data()
+                .lock()
+                .unwrap()
+                .iter()
+                .map(|(k, v)| (k.clone(), v.flatten_all().unwrap().to_vec1().unwrap()))
+                .collect()
+        };
+        let before = snapshot();
+        let cfg = UpdateConfig {
+            freeze_visual: true,
+            imitation_weight: 1.0,
+            ..UpdateConfig::default()
+        };
+        update(
+            &net,
+            &mut opt,
+            1e-2,
+            &cfg,
+            &st,
+            &tg,
+            &mut Rng::new(3),
+            &Device::Cpu,
+        )
+        .unwrap();
+        let after = snapshot();
+        let (mut frozen, mut moved) = (0, 0);
+        for (k, v) in &before {
+            let same = v == &after[k];
+            if k.starts_with("visual.") {
+                assert!(same, "{k} changed under freeze_visual");
+                frozen += 1;
+            } else if !same {
+                moved += 1;
+            }
+        }
+        assert!(frozen > 0 && moved > 0, "{frozen} frozen, {moved} moved");
+    }
+
     #[test]
     fn the_gradient_norm_clip_scales_to_the_limit() {
         let (vm, net) = tiny_net();
