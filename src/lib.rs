@@ -1,6 +1,7 @@
 //! uvonav: GPS-free PointGoal navigation. The `sim` crate simulates; this crate holds the learning
 //! and the tools around it: the VO dataset, scenes by name, pictures, and the CLI's commands.
 
+pub mod aim;
 pub mod cli;
 pub mod dataset;
 pub mod eval;

@@ -186,7 +186,27 @@ fn a_killed_run_resumes_and_its_folder_evaluates_deterministically() {
     assert!(String::from_utf8_lossy(&out.stderr).contains("GPS-free"));
     let root = Path::new(env!("CARGO_MANIFEST_DIR"));
     let phases = TINY.find("[[phase]]").unwrap();
-    let ft = TINY[..phases].replace("goal_sensor = \"gps-compass\"", "goal_sensor = \"vo\"")
+    // With a small AIM: the run's weights have none, so it starts fresh and the LSTM's F_a
+    // inputs start at zero.
+    let aim = r#"
+[net.aim]
+hidden = 16
+action_embedding = 4
+collision_embedding = 2
+features = 8
+place_weight = 0.05
+head_weight = 0.05
+[net.aim.cells]
+place_per_axis = 20
+place_extent_m = 25.0
+place_sigma_m = 0.5
+head_cells = 12
+head_kappa = 20.0
+"#;
+    let ft = TINY[..phases]
+        .replace("goal_sensor = \"gps-compass\"", "goal_sensor = \"vo\"")
+        .replace("aim_features = 0", "aim_features = 8")
+        .replace("\n[env]", &format!("{aim}\n[env]"))
         + &format!(
             "init = {:?}\n[train.vo]\nweights = {:?}\nrefine = 0\n\n",
             run.join("model.safetensors"),
@@ -228,6 +248,13 @@ freeze_visual = true
     assert!(String::from_utf8_lossy(&out.stdout).starts_with("finetune: 2 updates"));
     let meta = std::fs::read_to_string(ft_run.join("policy.json")).unwrap();
     assert!(meta.contains("\"goal_sensor\": \"vo\""), "{meta}");
+    // L_vc was logged: the AIM's two cross-entropies are numbers.
+    let csv = std::fs::read_to_string(ft_run.join("train.csv")).unwrap();
+    let last: Vec<&str> = csv.lines().last().unwrap().split(',').collect();
+    assert_eq!(last.len(), 22, "{csv}");
+    for f in &last[20..] {
+        assert!(f.parse::<f32>().unwrap().is_finite(), "{csv}");
+    }
     let o = tmp.path().join("ft-eval");
     let out = uvonav()
         .args(["--quiet", "eval", "--agent"])

@@ -122,6 +122,14 @@ impl TrainPolicyConfig {
             self.train.checkpoint_every >= 1,
             "train.checkpoint_every must be at least 1"
         );
+        anyhow::ensure!(
+            self.net.aim.is_none() || self.train.goal_sensor == GoalSensor::Vo,
+            "an AIM learns from the VO's integrated pose: it needs goal_sensor = \"vo\""
+        );
+        anyhow::ensure!(
+            self.net.aim.is_none() || self.phase.iter().all(|p| p.replay.is_none()),
+            "[phase.replay] does not keep the AIM's inputs: not with an AIM"
+        );
         match (self.train.goal_sensor, &self.train.vo) {
             (GoalSensor::Vo, None) => {
                 anyhow::bail!("goal_sensor = \"vo\" needs a [train.vo] section")

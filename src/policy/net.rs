@@ -4,6 +4,7 @@
 //! width / 2), a compression conv to about 2048 features, FC 512 + ReLU; goal
 //! [rho, cos phi, sin phi] -> 32; previous action -> 32; LSTM 2 x 512; actor 4, critic 1.
 
+use crate::aim::{AimConfig, AimInput, AimNet, AimOutput, AimState};
 use crate::nn::layers::{conv_norm, linear, Conv, Norm};
 use crate::nn::resnet::{Groups, ResNet18Gn, ResNetConfig};
 use crate::ops;
@@ -31,6 +32,9 @@ pub struct PolicyConfig {
     pub aim_features: usize,
     pub hidden: usize,
     pub layers: usize,
+    /// The action integration model whose F_a the LSTM reads (`aim_features` wide).
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub aim: Option<AimConfig>,
 }
 
 impl Default for PolicyConfig {
@@ -48,6 +52,7 @@ impl Default for PolicyConfig {
             aim_features: 0,
             hidden: 512,
             layers: 2,
+            aim: None,
         }
     }
 }
@@ -67,8 +72,18 @@ pub struct PolicyInput<'a> {
     pub prev_action: &'a Tensor,
     /// (T, B) f32: 1 where the LSTM state is reset before the step (an episode starts).
     pub resets: &'a Tensor,
-    /// The AIM's F_a, (T * B, aim_features), when the config has one.
-    pub aim: Option<&'a Tensor>,
+    /// The AIM's inputs beside the previous action, when the config has an AIM.
+    pub aim: Option<AimInputs<'a>>,
+}
+
+/// What the AIM reads besides the previous action (time-major rows as the policy's).
+#[derive(Clone, Copy)]
+pub struct AimInputs<'a> {
+    /// (T * B,) u32: 1 where the previous step collided.
+    pub collided: &'a Tensor,
+    /// (T * B, place cells) f32: the place code of each row's episode start (the static
+    /// start-relative goal), read where an episode starts.
+    pub start_place: &'a Tensor,
 }
 
 /// The LSTM's state per layer: h and c, each (B, hidden).
@@ -76,14 +91,23 @@ pub struct PolicyInput<'a> {
 pub struct RecurrentState {
     pub h: Vec<Tensor>,
     pub c: Vec<Tensor>,
+    /// The AIM's state, when the policy has an AIM.
+    pub aim: Option<AimState>,
 }
 
 impl RecurrentState {
-    /// The same function applied to every layer's h and c.
+    /// The same function applied to every layer's h and c (and the AIM's).
     pub fn map(&self, f: impl Fn(&Tensor) -> Result<Tensor>) -> Result<Self> {
         Ok(Self {
             h: self.h.iter().map(&f).collect::<Result<_>>()?,
             c: self.c.iter().map(&f).collect::<Result<_>>()?,
+            aim: match &self.aim {
+                Some(a) => Some(AimState {
+                    h: f(&a.h)?,
+                    c: f(&a.c)?,
+                }),
+                None => None,
+            },
         })
     }
 
@@ -97,14 +121,23 @@ impl RecurrentState {
         Self {
             h: self.h.iter().map(|t| t.detach()).collect(),
             c: self.c.iter().map(|t| t.detach()).collect(),
+            aim: self.aim.as_ref().map(AimState::detach),
         }
     }
 
     pub fn zeros(cfg: &PolicyConfig, batch: usize, dev: &Device) -> Result<Self> {
         let z = Tensor::zeros((batch, cfg.hidden), DType::F32, dev)?;
+        let aim = match &cfg.aim {
+            Some(a) => {
+                let z = Tensor::zeros((batch, a.hidden), DType::F32, dev)?;
+                Some(AimState { h: z.clone(), c: z })
+            }
+            None => None,
+        };
         Ok(Self {
             h: vec![z.clone(); cfg.layers],
             c: vec![z; cfg.layers],
+            aim,
         })
     }
 }
@@ -114,6 +147,8 @@ pub struct PolicyOutput {
     pub logits: Tensor,
     pub values: Tensor,
     pub state: RecurrentState,
+    /// The AIM's predictions (for L_vc), when the policy has an AIM.
+    pub aim: Option<AimOutput>,
 }
 
 /// One LSTM layer's weights, as `ops::lstm_sequence` takes them (gates i, f, g, o).
@@ -137,6 +172,7 @@ pub struct PolicyNet {
     lstm: Vec<LstmLayer>,
     actor: Linear,
     critic: Linear,
+    pub aim: Option<AimNet>,
 }
 
 impl PolicyNet {
@@ -163,6 +199,25 @@ impl PolicyNet {
         let visual = linear(vb.pp("visual.fc"), channels * gh * gw, cfg.visual_features)?;
         let goal = linear(vb.pp("goal"), 3, cfg.goal_features)?;
         let action = candle_nn::embedding(ACTIONS + 1, cfg.action_features, vb.pp("prev_action"))?;
+        let aim = match &cfg.aim {
+            Some(a) => {
+                if a.features != cfg.aim_features {
+                    candle_core::bail!(
+                        "aim.features = {} but aim_features = {}: they must agree",
+                        a.features,
+                        cfg.aim_features
+                    );
+                }
+                Some(AimNet::new(vb.pp("aim"), a)?)
+            }
+            None if cfg.aim_features != 0 => {
+                candle_core::bail!(
+                    "aim_features = {} needs an [net.aim] section",
+                    cfg.aim_features
+                )
+            }
+            None => None,
+        };
         let mut lstm = vec![];
         let mut input =
             cfg.visual_features + cfg.goal_features + cfg.action_features + cfg.aim_features;
@@ -189,6 +244,7 @@ impl PolicyNet {
             lstm,
             actor: linear(vb.pp("actor"), cfg.hidden, ACTIONS)?,
             critic: linear(vb.pp("critic"), cfg.hidden, 1)?,
+            aim,
         })
     }
 
@@ -225,9 +281,29 @@ impl PolicyNet {
             self.goal.forward(x.goal)?,
             self.action.forward(x.prev_action)?,
         ];
-        if let Some(a) = x.aim {
-            feats.push(a.clone());
-        }
+        // The AIM over the same rows, from its part of the state; F_a enters the policy
+        // detached (the authors' code: the policy gradient does not reach the AIM, which
+        // learns from L_vc alone).
+        let aim = match (&self.aim, x.aim, &state.aim) {
+            (Some(net), Some(inp), Some(s)) => {
+                let out = net.forward(
+                    &AimInput {
+                        prev_action: x.prev_action,
+                        collided: inp.collided,
+                        resets: x.resets,
+                        start_place: inp.start_place,
+                    },
+                    s,
+                )?;
+                feats.push(out.features.detach());
+                Some(out)
+            }
+            (None, None, _) => None,
+            (Some(_), _, _) => {
+                candle_core::bail!("a policy with an AIM needs its inputs and state")
+            }
+            (None, Some(_), _) => candle_core::bail!("AIM inputs given to a policy without an AIM"),
+        };
         let mut seq = Tensor::cat(&feats, D::Minus1)?.reshape((t, b, ()))?;
         // Row b's state is zeroed before step t where resets[t][b] is 1 (an episode starts):
         // one whole-sequence op per layer, resets inside the rollout included.
@@ -241,6 +317,7 @@ impl PolicyNet {
         let mut out_state = RecurrentState {
             h: vec![],
             c: vec![],
+            aim: aim.as_ref().map(|a| a.state.clone()),
         };
         for (l, layer) in self.lstm.iter().enumerate() {
             let (hs, cs) = ops::lstm_sequence_masked(
@@ -261,6 +338,7 @@ impl PolicyNet {
             logits,
             values,
             state: out_state,
+            aim,
         })
     }
 }
@@ -293,6 +371,7 @@ mod tests {
             aim_features: 0,
             hidden: 16,
             layers: 2,
+            aim: None,
         };
         let vb = VarBuilder::from_backend(
             Box::new(SeededVarMap::new(VarMap::new(), 5)),

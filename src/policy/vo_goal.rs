@@ -35,6 +35,11 @@ impl DeadReckonedGoal {
         let rel = self.pose.relative(&Pose2::new(goal.0, goal.1, 0.0));
         polar_of((rel.dx, rel.dz))
     }
+
+    /// The yaw integrated since the start (radians, wrapped).
+    pub fn yaw(&self) -> f32 {
+        sim::agent::wrap_angle(self.pose.yaw)
+    }
 }
 
 /// The VO goal sensor of a batch of slots.
@@ -60,6 +65,11 @@ impl VoGoalSensor {
     /// The VO's camera: the frames [`goals`](Self::goals) takes come from it.
     pub fn camera(&self) -> CameraSpec {
         self.odometry.camera()
+    }
+
+    /// The yaw the VO integrated in `slot` since its episode's start.
+    pub fn yaw(&self, slot: usize) -> f32 {
+        self.slots.get(slot).map_or(0.0, |s| s.goal.yaw())
     }
 
     /// A new episode starts in `slot`.

@@ -21,10 +21,12 @@ pub struct TrainState {
 }
 
 /// The columns of `train.csv`, one row per update. `reward`, `success`, `spl`, `soft_spl` and
-/// `distance_m` are means over the last 100 finished training episodes (the runner's window).
+/// `distance_m` are means over the last 100 finished training episodes (the runner's window);
+/// `place_ce` and `head_ce` are the AIM's two cross-entropies (NaN without an AIM). Runs of
+/// earlier versions wrote the first 20 columns only; their rows still read.
 pub const CSV_HEADER: &str = "update,frames,episodes,phase,expert_share,lr,reward,success,spl,\
 soft_spl,distance_m,policy_loss,value_loss,entropy,imitation_loss,expert_agreement,grad_norm,\
-frames_per_s,rollout_s,update_s";
+frames_per_s,rollout_s,update_s,place_ce,head_ce";
 
 /// The run folder: `config.toml`, `policy.json`, checkpoints, `train.csv`, `curves.png`.
 pub struct Folder {
@@ -102,7 +104,7 @@ impl Row {
     pub fn parse(line: &str) -> Result<Self> {
         let f: Vec<&str> = line.split(',').collect();
         anyhow::ensure!(
-            f.len() == 20,
+            f.len() == 20 || f.len() == 22,
             "train.csv row with {} fields: {line}",
             f.len()
         );

@@ -12,10 +12,12 @@ use super::replay::Replay;
 use super::run_folder::{plot_curves, read_rows, Folder, Row, TrainState, CSV_HEADER};
 use super::storage::RolloutStorage;
 use super::update::{update, Targets, UpdateStats};
+use crate::eval::drift::goal_point;
 use crate::eval::episodes::{split_episodes, EpisodeSet};
 use crate::nn::init::SeededVarMap;
 use crate::nn::io::named_vars;
 use crate::policy::config::{GoalSensor, PolicyMeta, TrainPolicyConfig};
+use crate::policy::net::AimInputs;
 use crate::policy::obs::{action_id, choose, goal_features, normalise_depth, StepTensors};
 use crate::policy::vo_goal::VoGoalSensor;
 use crate::policy::{PolicyNet, RecurrentState};
@@ -65,6 +67,8 @@ struct Envs<'a> {
     /// from it (rho, phi), updated once per step from the VO camera's view.
     vo: Option<VoGoalSensor>,
     vo_goal: Vec<[f32; 2]>,
+    /// The yaw the VO integrated since each episode's start (the AIM's head-direction target).
+    vo_yaw: Vec<f32>,
 }
 
 impl<'a> Envs<'a> {
@@ -93,6 +97,7 @@ impl<'a> Envs<'a> {
             started,
             vo,
             vo_goal: vec![[0.0; 2]; n],
+            vo_yaw: vec![0.0; n],
         };
         if let Some(vo) = &mut envs.vo {
             for i in 0..n {
@@ -129,6 +134,7 @@ impl<'a> Envs<'a> {
         for (i, g) in goals.into_iter().enumerate() {
             if active[i] {
                 self.vo_goal[i] = g;
+                self.vo_yaw[i] = vo.yaw(i);
             }
         }
         Ok(())
@@ -203,6 +209,31 @@ fn observe(
     }
 }
 
+/// The AIM's inputs of the environments `which` beside the previous action: the collision flag
+/// and the place code of the static start-relative goal (the agent's own inputs, no true pose).
+fn aim_inputs(
+    net: &PolicyNet,
+    envs: &Envs,
+    which: &[usize],
+    dev: &Device,
+) -> Result<Option<(Tensor, Tensor)>> {
+    let Some(aim) = &net.aim else {
+        return Ok(None);
+    };
+    let k = which.len();
+    let mut collided = Vec::with_capacity(k);
+    let mut place = Vec::with_capacity(k * aim.place.len());
+    for &i in which {
+        let p = envs.batch.envs[i].proprio();
+        collided.push(p.collided as u32);
+        place.extend(aim.place.code(goal_point(p.pointgoal)));
+    }
+    Ok(Some((
+        Tensor::from_vec(collided, k, dev)?,
+        Tensor::from_vec(place, (k, aim.place.len()), dev)?,
+    )))
+}
+
 /// Values (and the state they leave) of one step for the environments `which`.
 fn step_values(
     net: &PolicyNet,
@@ -220,7 +251,13 @@ fn step_values(
     let x = StepTensors::new(d, g, p, vec![0.0; n], (cam.height, cam.width), dev)?;
     let idx = Tensor::from_vec(which.iter().map(|&i| i as u32).collect::<Vec<_>>(), n, dev)?;
     let sub = state.select(&idx)?;
-    let out = net.forward(&x.input(), &sub)?;
+    let aim = aim_inputs(net, envs, which, dev)?;
+    let mut input = x.input();
+    input.aim = aim.as_ref().map(|(c, p)| AimInputs {
+        collided: c,
+        start_place: p,
+    });
+    let out = net.forward(&input, &sub)?;
     Ok(out.values.flatten_all()?.to_vec1::<f32>()?)
 }
 
@@ -321,7 +358,25 @@ pub fn train(cfg: &TrainPolicyConfig, out: &Path) -> Result<TrainState> {
         None => {
             if let Some(init) = &cfg.train.init {
                 let path = crate::paths::existing(init, "train.init weights")?;
-                crate::nn::io::load_into(&vm, &path, "initial policy weights", &dev)?;
+                if cfg.net.aim.is_some() {
+                    // The initial weights may have no AIM: it starts from its seeded
+                    // initialisation and the LSTM's weights on F_a from zero.
+                    let new = crate::nn::io::load_into_widening(
+                        &vm,
+                        &path,
+                        "initial policy weights",
+                        "aim.",
+                        &dev,
+                    )?;
+                    if !new.is_empty() {
+                        eprintln!(
+                            "train-policy: {} tensors not in the initial weights start fresh (the AIM; the LSTM's F_a inputs at zero)",
+                            new.len()
+                        );
+                    }
+                } else {
+                    crate::nn::io::load_into(&vm, &path, "initial policy weights", &dev)?;
+                }
                 eprintln!("train-policy: starting from {}", path.display());
             }
             TrainState::default()
@@ -363,6 +418,9 @@ pub fn train(cfg: &TrainPolicyConfig, out: &Path) -> Result<TrainState> {
     let mut rec = RecurrentState::zeros(&cfg.net, n, &dev)?;
     let mut done_before = vec![true; n];
     let mut storage = RolloutStorage::new(t_len, n, px);
+    if let Some(aim) = &net.aim {
+        storage = storage.with_aim(aim.place.len());
+    }
     // DAgger's aggregated dataset, made when a phase first asks for one (memory only: a resumed
     // run starts it empty), and the rollout a stored one is unpacked into.
     let mut replay: Option<Replay> = None;
@@ -400,7 +458,25 @@ pub fn train(cfg: &TrainPolicyConfig, out: &Path) -> Result<TrainState> {
                 (camera.height, camera.width),
                 &dev,
             )?;
-            let o = net.forward(&x.input(), &rec)?;
+            let aim = aim_inputs(&net, &envs, &all, &dev)?;
+            if let (Some((c, p)), Some(a)) = (&aim, &net.aim) {
+                storage.collided[row..row + n].copy_from_slice(&c.to_vec1::<u32>()?);
+                let cells = a.place.len();
+                storage.start_place[row * cells..(row + n) * cells]
+                    .copy_from_slice(&p.flatten_all()?.to_vec1::<f32>()?);
+                for i in 0..n {
+                    // L_vc's targets: the VO-integrated pose, never the true one.
+                    let (pc, hc) = a.targets(goal_point(envs.vo_goal[i]), envs.vo_yaw[i]);
+                    storage.place_target[row + i] = pc;
+                    storage.head_target[row + i] = hc;
+                }
+            }
+            let mut input = x.input();
+            input.aim = aim.as_ref().map(|(c, p)| AimInputs {
+                collided: c,
+                start_place: p,
+            });
+            let o = net.forward(&input, &rec)?;
             rec = o.state.detach();
             let logits = o.logits.reshape((n, ()))?.to_vec2::<f32>()?;
             let values = o.values.flatten_all()?.to_vec1::<f32>()?;
@@ -624,7 +700,7 @@ fn row_line(
         }
     };
     format!(
-        "{},{},{},{},{:.4},{:.3e},{:.4},{:.4},{:.4},{:.4},{:.4},{:.5},{:.5},{:.5},{:.5},{:.4},{:.4},{:.1},{:.3},{:.3}",
+        "{},{},{},{},{:.4},{:.3e},{:.4},{:.4},{:.4},{:.4},{:.4},{:.5},{:.5},{:.5},{:.5},{:.4},{:.4},{:.1},{:.3},{:.3},{:.4},{:.4}",
         s.updates,
         s.frames,
         s.episodes,
@@ -644,6 +720,8 @@ fn row_line(
         st.grad_norm,
         fps,
         rollout_s,
-        update_s
+        update_s,
+        st.place_ce,
+        st.head_ce
     )
 }

@@ -24,6 +24,15 @@ pub struct RolloutStorage {
     pub values: Vec<f32>,
     /// (T * N) the expert's action at the step (imitation label; DAgger).
     pub expert: Vec<u32>,
+    /// (T * N) 1 where the previous step collided (the AIM's input).
+    pub collided: Vec<u32>,
+    /// Place cells of the AIM (0: none, and the three fields below stay empty).
+    pub place_cells: usize,
+    /// (T * N * place_cells) the place code of each row's episode start (the AIM's h0).
+    pub start_place: Vec<f32>,
+    /// (T * N) the AIM's target cells from the VO-integrated pose (L_vc).
+    pub place_target: Vec<u32>,
+    pub head_target: Vec<u32>,
     /// `[t][env]`: reward, episode ended by Stop, by the time limit (with the critic's value of
     /// the cut-off observation, which GAE bootstraps from).
     pub rewards: Vec<Vec<f32>>,
@@ -52,6 +61,11 @@ impl RolloutStorage {
             log_probs: vec![0.0; n],
             values: vec![0.0; n],
             expert: vec![0; n],
+            collided: vec![0; n],
+            place_cells: 0,
+            start_place: vec![],
+            place_target: vec![],
+            head_target: vec![],
             rewards: vec![vec![0.0; envs]; steps],
             terminated: vec![vec![false; envs]; steps],
             truncated: vec![vec![false; envs]; steps],
@@ -60,6 +74,16 @@ impl RolloutStorage {
             start_state: None,
             len: 0,
         }
+    }
+
+    /// The same storage with room for an AIM of `place_cells` place cells.
+    pub fn with_aim(mut self, place_cells: usize) -> Self {
+        let n = self.steps * self.envs;
+        self.place_cells = place_cells;
+        self.start_place = vec![0.0; n * place_cells];
+        self.place_target = vec![0; n];
+        self.head_target = vec![0; n];
+        self
     }
 
     /// Starts a new rollout from `state`; `done_before[env]` says an episode starts at step 0.
@@ -143,6 +167,7 @@ impl RolloutStorage {
                 .iter()
                 .map(|c| c.index_select(&idx, 0))
                 .collect::<Result<_>>()?,
+            aim: s.aim.as_ref().map(|a| a.select(&idx)).transpose()?,
         })
     }
 }

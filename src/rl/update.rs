@@ -11,6 +11,7 @@
 use super::minibatch::recurrent_minibatches;
 use super::ppo_loss::{ppo_loss, PpoCoefficients, PpoTargets};
 use super::storage::RolloutStorage;
+use crate::policy::net::AimInputs;
 use crate::policy::{PolicyInput, PolicyNet};
 use crate::vo::optim::Optimizer;
 use anyhow::Result;
@@ -67,6 +68,9 @@ pub struct UpdateStats {
     pub expert_agreement: f32,
     /// The gradient's norm before the clip.
     pub grad_norm: f32,
+    /// The AIM's place-cell and head-direction cross-entropies (NaN without an AIM).
+    pub place_ce: f32,
+    pub head_ce: f32,
     /// Samples passed through forward and backward (steps x envs x epochs).
     pub samples: usize,
 }
@@ -116,13 +120,25 @@ pub fn update(
                 .collect();
             let resets = Tensor::from_vec(resets, (t_len, m), dev)?;
             let state = rollout.start_state_of(envs)?;
+            let aim_in = match net.aim {
+                Some(_) => Some((
+                    rollout.gather_u32(&rollout.collided, envs, dev)?,
+                    rollout.gather_f32(&rollout.start_place, rollout.place_cells, envs, dev)?,
+                    rollout.gather_u32(&rollout.place_target, envs, dev)?,
+                    rollout.gather_u32(&rollout.head_target, envs, dev)?,
+                )),
+                None => None,
+            };
             let out = net.forward_with(
                 &PolicyInput {
                     depth: &depth,
                     goal: &goal,
                     prev_action: &prev,
                     resets: &resets,
-                    aim: None,
+                    aim: aim_in.as_ref().map(|(c, p, _, _)| AimInputs {
+                        collided: c,
+                        start_place: p,
+                    }),
                 },
                 &state,
                 cfg.freeze_visual,
@@ -165,6 +181,13 @@ pub fn update(
             if cfg.imitation_weight != 0.0 {
                 loss = (loss + (&ce * cfg.imitation_weight)?)?;
             }
+            // L_vc: the AIM against the cells of the VO-integrated pose.
+            if let (Some(aim), Some(o), Some((_, _, pt, ht))) = (&net.aim, &out.aim, &aim_in) {
+                let (vc, place, head) = aim.loss(o, pt, ht)?;
+                loss = (loss + vc)?;
+                stats.place_ce += place.to_scalar::<f32>()?;
+                stats.head_ce += head.to_scalar::<f32>()?;
+            }
             let mut grads = loss.backward()?;
             let norm = opt.clip_grad_norm(&mut grads, cfg.max_grad_norm)?;
             opt.step(&grads, lr)?;
@@ -190,6 +213,12 @@ pub fn update(
     stats.imitation_loss /= c;
     stats.expert_agreement /= c;
     stats.grad_norm /= c;
+    if net.aim.is_some() {
+        stats.place_ce /= c;
+        stats.head_ce /= c;
+    } else {
+        (stats.place_ce, stats.head_ce) = (f32::NAN, f32::NAN);
+    }
     Ok(stats)
 }
 

@@ -95,10 +95,7 @@ pub fn run(a: &Args) -> Result<()> {
         while t0.elapsed().as_secs_f64() < 2.0 {
             let o = net.forward(&x, &state)?;
             let _ = o.logits.to_vec3::<f32>()?;
-            state = RecurrentState {
-                h: o.state.h.iter().map(|t| t.detach()).collect(),
-                c: o.state.c.iter().map(|t| t.detach()).collect(),
-            };
+            state = o.state.detach();
             k += 1;
         }
         best = best.max((k * n) as f64 / t0.elapsed().as_secs_f64());
