@@ -271,3 +271,47 @@ freeze_visual = true
     );
     assert!(stdout.starts_with("eval val gps-free: SR "), "{stdout}");
 }
+
+/// DD-PPO over MPI (built with `--features mpi`; needs OpenMPI's `mpirun`): two workers on this
+/// machine train the tiny config, their gradients all-reduced, and end with the same weights
+/// (the runner checks and says so); frames count both workers'. That the averaged update equals
+/// one update over both workers' data is `rl::update`'s test.
+#[cfg(feature = "mpi")]
+#[test]
+fn two_mpi_workers_train_one_policy() {
+    let tmp = tempfile::tempdir().unwrap();
+    let cfg = tmp.path().join("tiny.toml");
+    std::fs::write(&cfg, TINY).unwrap();
+    let run = tmp.path().join("run");
+    let out = Command::new("mpirun")
+        .env("OMPI_ALLOW_RUN_AS_ROOT", "1")
+        .env("OMPI_ALLOW_RUN_AS_ROOT_CONFIRM", "1")
+        .args(["--oversubscribe", "-np", "2"])
+        .arg(env!("CARGO_BIN_EXE_uvonav"))
+        .args(["--quiet", "train-policy", "--config"])
+        .arg(&cfg)
+        .arg("--out")
+        .arg(&run)
+        .output()
+        .expect("mpirun (apt-get install openmpi-bin libopenmpi-dev)");
+    let (stdout, stderr) = (
+        String::from_utf8_lossy(&out.stdout),
+        String::from_utf8_lossy(&out.stderr),
+    );
+    assert!(out.status.success(), "{stderr}");
+    assert!(stderr.contains("2 workers (DD-PPO"), "{stderr}");
+    assert!(stderr.contains("the 2 workers' weights agree"), "{stderr}");
+    // 640 frames over two workers of 16 frames per update: 20 updates, reported once.
+    assert_eq!(
+        stdout
+            .matches("train-policy: 20 updates, 640 frames")
+            .count(),
+        1,
+        "{stdout}"
+    );
+    assert_eq!(updates_done(&run), 20);
+    assert_eq!(updates_done(&run.join("rank-1")), 20);
+    let a = std::fs::read(run.join("model.safetensors")).unwrap();
+    let b = std::fs::read(run.join("rank-1/model.safetensors")).unwrap();
+    assert_eq!(a, b, "both workers saved the same weights");
+}

@@ -208,7 +208,7 @@ mod tests {
         let at = p.centres[137];
         let code = p.code((at[0], at[1]));
         assert!(code[137] > 0.99, "{}", code[137]);
-        for theta in [0.0, 1.0, -3.0, 3.1, 0.5236] {
+        for theta in [0.0, 1.0, -3.0, 3.1, 0.6] {
             let code = h.code(theta);
             assert!((code.iter().sum::<f32>() - 1.0).abs() < 1e-4);
             let k = argmax(&code);

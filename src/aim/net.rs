@@ -365,8 +365,8 @@ mod tests {
             .unwrap();
         let f = out.features.to_vec2::<f32>().unwrap();
         for s in 2..t {
-            for k in 0..3 {
-                assert!((f[s * b][k] - f[s * b + 1][k]).abs() < 1e-6, "step {s}");
+            for (x, y) in f[s * b].iter().zip(&f[s * b + 1]) {
+                assert!((x - y).abs() < 1e-6, "step {s}");
             }
         }
         assert!((f[2][0] - f[0][0]).abs() > 1e-6 || (f[2][1] - f[0][1]).abs() > 1e-6);

@@ -17,7 +17,8 @@ use std::path::PathBuf;
 
 #[derive(Parser)]
 pub struct Args {
-    /// `dropin` (GPS-free: the shipped oracle policy with the VO's dead-reckoned goal, not
+    /// `gps-free` (the shipped GPS-free agent: the oracle fine-tuned with the VO's goal and the
+    /// AIM), `dropin` (GPS-free: the shipped oracle policy with the VO's dead-reckoned goal, not
     /// fine-tuned: the paper's drop-in agent), `oracle` (BASELINE with the true pose: the
     /// shipped GPS+compass policy), `expert` (BASELINE with the true pose: the shortest-path
     /// follower under the same actuation noise, the ceiling for any policy) or a policy
@@ -86,6 +87,8 @@ pub struct Args {
 
 /// The shipped GPS+compass oracle's weights folder.
 pub const ORACLE_WEIGHTS: &str = "assets/policy/oracle-cpu";
+/// The shipped GPS-free agent's weights folder (the oracle fine-tuned with the VO and the AIM).
+pub const GPS_FREE_WEIGHTS: &str = "assets/policy/gps-free-cpu";
 
 /// Where an evaluated policy's goal comes from.
 #[derive(Clone, Copy, Debug, PartialEq, Eq, clap::ValueEnum)]
@@ -114,10 +117,16 @@ fn make_agent(a: &Args) -> Result<(Box<dyn Agent>, Option<String>)> {
                 GoalArg::GpsCompass
             },
         ),
+        "gps-free" => (
+            crate::paths::existing(std::path::Path::new(GPS_FREE_WEIGHTS), "GPS-free weights")?,
+            GoalArg::Vo,
+        ),
         folder => {
             let dir = crate::paths::existing(std::path::Path::new(folder), "policy weights folder")
                 .with_context(|| {
-                    format!("--agent {folder}: not `dropin`, `oracle`, `expert` or a folder")
+                    format!(
+                        "--agent {folder}: not `gps-free`, `dropin`, `oracle`, `expert` or a folder"
+                    )
                 })?;
             let goal = match crate::policy::config::PolicyMeta::load(&dir.join("policy.json"))?
                 .goal_sensor

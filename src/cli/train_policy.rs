@@ -63,6 +63,9 @@ fn train(
         .to_string();
     let out = out.unwrap_or_else(|| PathBuf::from("out/policy").join(stem));
     let s = crate::rl::runner::train(cfg, &out)?;
+    if crate::rl::dist::is_secondary() {
+        return Ok(());
+    }
     println!(
         "{what}: {} updates, {} frames, {} episodes in {:.0} s; weights in {}",
         s.updates,

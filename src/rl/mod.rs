@@ -4,6 +4,7 @@
 //! steps the environments and checkpoints the run ([`runner`]), kept apart as rsl_rl and cleanrl
 //! keep algorithm, storage and runner apart.
 
+pub mod dist;
 pub mod gae;
 pub mod minibatch;
 pub mod ppo_loss;

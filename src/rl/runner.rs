@@ -7,11 +7,12 @@
 //! then PPO. The expert and the GPS+compass goal read the true pose: this runner trains the
 //! labelled GPS+compass baseline (the oracle), and nothing it trains is GPS-free.
 
+use super::dist::Comm;
 use super::gae::{gae, Rollout};
 use super::replay::Replay;
 use super::run_folder::{plot_curves, read_rows, Folder, Row, TrainState, CSV_HEADER};
 use super::storage::RolloutStorage;
-use super::update::{update, Targets, UpdateStats};
+use super::update::{update_dist, Targets, UpdateStats};
 use crate::eval::drift::goal_point;
 use crate::eval::episodes::{split_episodes, EpisodeSet};
 use crate::nn::init::SeededVarMap;
@@ -267,8 +268,35 @@ fn lerp(a: f64, b: f64, t: f64) -> f64 {
 
 /// Trains the policy `cfg` describes into the run folder `out` (resuming a run found there).
 pub fn train(cfg: &TrainPolicyConfig, out: &Path) -> Result<TrainState> {
+    let comm = super::dist::from_env()?;
+    train_with(cfg, out, comm.as_ref())
+}
+
+/// [`train`] as one worker of `comm` (DD-PPO, `rl::dist`). Worker 0 owns the run folder
+/// `out`; worker r keeps its own checkpoints and log in `out/rank-<r>/`. At the start every
+/// worker takes worker 0's weights, optimiser state and progress; each then steps its own
+/// environments (its own seeds), and the gradients are averaged every minibatch, so the
+/// weights stay the same everywhere (checked at the end). Frames count all workers'.
+pub fn train_with(cfg: &TrainPolicyConfig, out: &Path, comm: &dyn Comm) -> Result<TrainState> {
     let dev = Device::Cpu;
-    let (folder, resumed) = Folder::open(out, cfg)?;
+    let (rank, workers) = (comm.rank(), comm.size());
+    let out = if rank == 0 {
+        out.to_path_buf()
+    } else {
+        // Only worker 0 reports progress; the others keep their log in their own folder.
+        crate::progress::set_quiet(true);
+        super::dist::set_secondary();
+        out.join(format!("rank-{rank}"))
+    };
+    // Worker 0's seeds are the single-worker run's; the others' are derived from them.
+    let salt = |x: u64| {
+        if rank == 0 {
+            x
+        } else {
+            Rng::derive(x, 0xd15_0000 + rank as u64).next_u64()
+        }
+    };
+    let (folder, resumed) = Folder::open(&out, cfg)?;
     let split = match cfg.env.split.as_str() {
         "train" => Split::Train,
         "val" => Split::Val,
@@ -382,6 +410,18 @@ pub fn train(cfg: &TrainPolicyConfig, out: &Path) -> Result<TrainState> {
             TrainState::default()
         }
     };
+    if workers > 1 {
+        opt.sync_state(|b| comm.broadcast_from_first(b))?;
+        let first = |x: u64| comm.sum_u64(if rank == 0 { x } else { 0 });
+        state.updates = first(state.updates)?;
+        state.frames = first(state.frames)?;
+        state.episodes = first(state.episodes)?;
+        if rank == 0 {
+            eprintln!(
+                "train-policy: {workers} workers (DD-PPO: gradients averaged over them every minibatch)"
+            );
+        }
+    }
     let csv_path = folder.dir.join("train.csv");
     let mut rows = read_rows(&csv_path, state.updates)?;
     let mut csv = std::fs::File::create(&csv_path)?;
@@ -410,7 +450,7 @@ pub fn train(cfg: &TrainPolicyConfig, out: &Path) -> Result<TrainState> {
         &set,
         env_config,
         n,
-        Rng::derive(cfg.train.seed, 0x7a11 + state.updates).next_u64(),
+        salt(Rng::derive(cfg.train.seed, 0x7a11 + state.updates).next_u64()),
         vo,
     )?;
     let expert = ShortestPathFollower::default();
@@ -435,7 +475,9 @@ pub fn train(cfg: &TrainPolicyConfig, out: &Path) -> Result<TrainState> {
         let (phase, into) = cfg.phase_at(state.frames);
         let share = lerp(phase.expert_share_start, phase.expert_share_end, into);
         let lr = lerp(phase.lr, phase.lr_end, into);
-        let mut rng = Rng::derive(cfg.train.seed, 0xac7 + state.updates);
+        let mut rng = Rng::new(salt(
+            Rng::derive(cfg.train.seed, 0xac7 + state.updates).next_u64(),
+        ));
         let rollout_t0 = Instant::now();
         storage.begin(rec.detach(), done_before.clone());
         for t in 0..t_len {
@@ -562,7 +604,7 @@ pub fn train(cfg: &TrainPolicyConfig, out: &Path) -> Result<TrainState> {
         );
         let rollout_s = rollout_t0.elapsed().as_secs_f64();
         let update_t0 = Instant::now();
-        let stats = update(
+        let stats = update_dist(
             &net,
             &mut opt,
             lr,
@@ -574,6 +616,7 @@ pub fn train(cfg: &TrainPolicyConfig, out: &Path) -> Result<TrainState> {
             },
             &mut rng,
             &dev,
+            comm,
         )?;
         if let Some(rc) = &phase.replay {
             let buffer = match &mut replay {
@@ -604,7 +647,7 @@ pub fn train(cfg: &TrainPolicyConfig, out: &Path) -> Result<TrainState> {
             };
             for _ in 0..rc.rollouts_per_update {
                 buffer.draw_into(&mut rng, &mut replayed);
-                update(
+                update_dist(
                     &net,
                     &mut opt,
                     lr,
@@ -613,12 +656,13 @@ pub fn train(cfg: &TrainPolicyConfig, out: &Path) -> Result<TrainState> {
                     &zeros,
                     &mut rng,
                     &dev,
+                    comm,
                 )?;
             }
         }
         let times = (rollout_s, update_t0.elapsed().as_secs_f64());
         state.updates += 1;
-        state.frames += (n * t_len) as u64;
+        state.frames += (n * t_len * workers) as u64;
         let (w0, f0) = window_start;
         let fps = (state.frames - f0) as f64 / w0.elapsed().as_secs_f64().max(1e-9);
         window_start = (Instant::now(), state.frames);
@@ -666,11 +710,43 @@ pub fn train(cfg: &TrainPolicyConfig, out: &Path) -> Result<TrainState> {
         }
     }
     progress.finish(state.frames as usize);
+    if workers > 1 {
+        check_workers_agree(&vm, comm)?;
+        if rank == 0 {
+            eprintln!("train-policy: the {workers} workers' weights agree");
+        }
+    }
     std::fs::copy(
         folder.dir.join(&state.model_file),
         folder.dir.join("model.safetensors"),
     )?;
     Ok(state)
+}
+
+/// Fails unless every worker holds the same weights (within float rounding of the mean).
+fn check_workers_agree(vm: &VarMap, comm: &dyn Comm) -> Result<()> {
+    let mut flat = Vec::new();
+    {
+        let data = vm.data().lock().expect("var map lock");
+        let mut names: Vec<&String> = data.keys().collect();
+        names.sort();
+        for k in names {
+            flat.extend(data[k].flatten_all()?.to_vec1::<f32>()?);
+        }
+    }
+    let mut mean = flat.clone();
+    comm.all_reduce_mean(&mut mean)?;
+    let off = flat
+        .iter()
+        .zip(&mean)
+        .any(|(a, m)| (a - m).abs() > 1e-6 * (1.0 + m.abs()));
+    let disagreeing = comm.sum_u64(off as u64)?;
+    anyhow::ensure!(
+        disagreeing == 0,
+        "{disagreeing} of {} workers ended with other weights than the rest",
+        comm.size()
+    );
+    Ok(())
 }
 
 /// The log-probability of action `a` under `logits`.

@@ -8,6 +8,7 @@
 //!   action recorded at every step, plus the same value loss so the critic is ready when PPO
 //!   takes over.
 
+use super::dist::{Comm, Single};
 use super::minibatch::recurrent_minibatches;
 use super::ppo_loss::{ppo_loss, PpoCoefficients, PpoTargets};
 use super::storage::RolloutStorage;
@@ -92,6 +93,24 @@ pub fn update(
     targets: &Targets,
     rng: &mut Rng,
     dev: &Device,
+) -> Result<UpdateStats> {
+    update_dist(net, opt, lr, cfg, rollout, targets, rng, dev, &Single)
+}
+
+/// [`update`] as one worker of `comm` (DD-PPO): each minibatch's gradient is averaged over the
+/// workers (an all-reduce) before the clip and the step, so every worker takes the same step.
+/// The statistics are this worker's.
+#[allow(clippy::too_many_arguments)]
+pub fn update_dist(
+    net: &PolicyNet,
+    opt: &mut Optimizer,
+    lr: f64,
+    cfg: &UpdateConfig,
+    rollout: &RolloutStorage,
+    targets: &Targets,
+    rng: &mut Rng,
+    dev: &Device,
+    comm: &dyn Comm,
 ) -> Result<UpdateStats> {
     let t_len = rollout.steps;
     anyhow::ensure!(rollout.len == t_len, "the rollout is not full");
@@ -189,6 +208,9 @@ pub fn update(
                 stats.head_ce += head.to_scalar::<f32>()?;
             }
             let mut grads = loss.backward()?;
+            if comm.size() > 1 {
+                opt.reduce_grads(&mut grads, |g| comm.all_reduce_mean(g))?;
+            }
             let norm = opt.clip_grad_norm(&mut grads, cfg.max_grad_norm)?;
             opt.step(&grads, lr)?;
             let agree = logits
@@ -243,6 +265,7 @@ mod tests {
             aim_features: 0,
             hidden: 16,
             layers: 1,
+            aim: None,
         };
         let vm = VarMap::new();
         let vb = VarBuilder::from_backend(
@@ -329,6 +352,180 @@ mod tests {
     }
 
     /// The clip: after `clip_grad_norm` the gradient's global norm is the limit.
+    /// Environments `envs` of a rollout and its targets.
+    fn subset(st: &RolloutStorage, tg: &Targets, envs: &[usize]) -> (RolloutStorage, Targets) {
+        let (t, px) = (st.steps, st.pixels);
+        let mut out = RolloutStorage::new(t, envs.len(), px);
+        let idx = Tensor::from_vec(
+            envs.iter().map(|&e| e as u32).collect::<Vec<_>>(),
+            envs.len(),
+            &Device::Cpu,
+        )
+        .unwrap();
+        out.begin(
+            st.start_state.as_ref().unwrap().select(&idx).unwrap(),
+            envs.iter().map(|&e| st.done_before[e]).collect(),
+        );
+        for s in 0..t {
+            for (k, &e) in envs.iter().enumerate() {
+                let (a, b) = (s * st.envs + e, s * envs.len() + k);
+                out.depth[b * px..(b + 1) * px].copy_from_slice(&st.depth[a * px..(a + 1) * px]);
+                out.goal[b * 3..b * 3 + 3].copy_from_slice(&st.goal[a * 3..a * 3 + 3]);
+                out.prev_action[b] = st.prev_action[a];
+                out.actions[b] = st.actions[a];
+                out.log_probs[b] = st.log_probs[a];
+                out.values[b] = st.values[a];
+                out.expert[b] = st.expert[a];
+                out.rewards[s][k] = st.rewards[s][e];
+                out.terminated[s][k] = st.terminated[s][e];
+                out.truncated[s][k] = st.truncated[s][e];
+            }
+        }
+        out.len = t;
+        let pick = |g: &Vec<Vec<f32>>| -> Vec<Vec<f32>> {
+            g.iter()
+                .map(|row| envs.iter().map(|&e| row[e]).collect())
+                .collect()
+        };
+        let tg = Targets {
+            advantages: pick(&tg.advantages),
+            returns: pick(&tg.returns),
+        };
+        (out, tg)
+    }
+
+    /// Workers as threads of one process: the all-reduce through shared slots and a barrier.
+    struct Threads {
+        rank: usize,
+        slots: std::sync::Arc<(std::sync::Mutex<Vec<Vec<f32>>>, std::sync::Barrier)>,
+    }
+
+    impl Comm for Threads {
+        fn rank(&self) -> usize {
+            self.rank
+        }
+        fn size(&self) -> usize {
+            2
+        }
+        fn all_reduce_mean(&self, buf: &mut [f32]) -> Result<()> {
+            let (slots, barrier) = &*self.slots;
+            slots.lock().unwrap()[self.rank] = buf.to_vec();
+            barrier.wait();
+            {
+                let all = slots.lock().unwrap();
+                for (i, b) in buf.iter_mut().enumerate() {
+                    *b = (all[0][i] + all[1][i]) / 2.0;
+                }
+            }
+            barrier.wait();
+            Ok(())
+        }
+        fn broadcast_from_first(&self, _buf: &mut [f32]) -> Result<()> {
+            unimplemented!("not used here")
+        }
+        fn sum_u64(&self, _x: u64) -> Result<u64> {
+            unimplemented!("not used here")
+        }
+    }
+
+    fn params(vm: &VarMap) -> Vec<f32> {
+        let data = vm.data().lock().unwrap();
+        let mut names: Vec<&String> = data.keys().collect();
+        names.sort();
+        names
+            .iter()
+            .flat_map(|k| data[*k].flatten_all().unwrap().to_vec1::<f32>().unwrap())
+            .collect()
+    }
+
+    #[test]
+    fn data_parallel_updates_equal_one_update_over_the_union() {
+        // PPO and imitation, gradient clip included: two workers with two environments each,
+        // gradients all-reduced, against one worker with all four (one minibatch, so each
+        // step's loss over the union is the mean of the two workers' losses).
+        let cfg = UpdateConfig {
+            epochs: 3,
+            minibatches: 1,
+            max_grad_norm: 0.05,
+            imitation_weight: 0.5,
+            ..UpdateConfig::default()
+        };
+        let (vm, net) = tiny_net();
+        let (st, tg) = rollout(&net);
+        let mut opt = Optimizer::new(
+            crate::vo::optim::OptimizerKind::Adam,
+            crate::nn::io::named_vars(&vm),
+        )
+        .unwrap();
+        update(
+            &net,
+            &mut opt,
+            1e-2,
+            &cfg,
+            &st,
+            &tg,
+            &mut Rng::new(5),
+            &Device::Cpu,
+        )
+        .unwrap();
+        let union = params(&vm);
+
+        let slots = std::sync::Arc::new((
+            std::sync::Mutex::new(vec![vec![]; 2]),
+            std::sync::Barrier::new(2),
+        ));
+        let workers: Vec<Vec<f32>> = std::thread::scope(|s| {
+            let handles: Vec<_> = [[0usize, 1], [2, 3]]
+                .into_iter()
+                .enumerate()
+                .map(|(rank, envs)| {
+                    let slots = slots.clone();
+                    let (st, tg, cfg) = (&st, &tg, &cfg);
+                    s.spawn(move || {
+                        let (vm, net) = tiny_net();
+                        let (part, ptg) = subset(st, tg, &envs);
+                        let mut opt = Optimizer::new(
+                            crate::vo::optim::OptimizerKind::Adam,
+                            crate::nn::io::named_vars(&vm),
+                        )
+                        .unwrap();
+                        let comm = Threads { rank, slots };
+                        update_dist(
+                            &net,
+                            &mut opt,
+                            1e-2,
+                            cfg,
+                            &part,
+                            &ptg,
+                            &mut Rng::new(5),
+                            &Device::Cpu,
+                            &comm,
+                        )
+                        .unwrap();
+                        params(&vm)
+                    })
+                })
+                .collect();
+            handles.into_iter().map(|h| h.join().unwrap()).collect()
+        });
+        assert_eq!(workers[0], workers[1], "the workers' weights agree exactly");
+        let max_abs = |a: &[f32], b: &[f32]| {
+            a.iter()
+                .zip(b)
+                .map(|(x, y)| (x - y).abs())
+                .fold(0f32, f32::max)
+        };
+        let moved = max_abs(&union, &params(&tiny_net().0));
+        assert!(moved > 1e-3, "the update moved the weights ({moved})");
+        // Equal up to the summation order's rounding (Adam divides by the gradients' own
+        // size, so rounding in tiny gradients shows at about 1e-4 of the step).
+        let diff = max_abs(&union, &workers[0]);
+        assert!(
+            diff < 1e-3 * moved,
+            "data-parallel differs from the union by {diff} (the update moved {moved})"
+        );
+    }
+
     #[test]
     fn a_frozen_visual_encoder_keeps_its_weights_while_the_rest_learns() {
         let (vm, net) = tiny_net();

@@ -107,6 +107,85 @@ impl Optimizer {
         Ok(norm)
     }
 
+    /// Replaces every parameter's gradient by what `reduce` makes of them all, laid end to end
+    /// in the parameters' (sorted) order, a missing gradient as zeros (data-parallel training:
+    /// an all-reduce averaging the workers' gradients). Every worker runs the same graph, so
+    /// the same parameters have gradients everywhere.
+    pub fn reduce_grads(
+        &self,
+        grads: &mut candle_core::backprop::GradStore,
+        reduce: impl FnOnce(&mut [f32]) -> Result<()>,
+    ) -> Result<()> {
+        let mut flat = Vec::new();
+        let mut present = Vec::with_capacity(self.params.len());
+        for (_, p) in &self.params {
+            let n = p.as_tensor().elem_count();
+            match grads.get(p.as_tensor()) {
+                Some(g) => {
+                    flat.extend(
+                        g.flatten_all()?
+                            .to_dtype(candle_core::DType::F32)?
+                            .to_vec1::<f32>()?,
+                    );
+                    present.push(true);
+                }
+                None => {
+                    flat.resize(flat.len() + n, 0.0);
+                    present.push(false);
+                }
+            }
+        }
+        reduce(&mut flat)?;
+        let mut at = 0;
+        for ((_, p), &has) in self.params.iter().zip(&present) {
+            let t = p.as_tensor();
+            let n = t.elem_count();
+            if has {
+                let g = Tensor::from_slice(&flat[at..at + n], t.shape(), t.device())?
+                    .to_dtype(t.dtype())?;
+                grads.insert(t, g);
+            }
+            at += n;
+        }
+        Ok(())
+    }
+
+    /// Passes the parameters and the moments, end to end, through `sync` and takes back what it
+    /// leaves (data-parallel training: a broadcast from the first worker, so that every worker
+    /// starts from the same weights and optimiser state).
+    pub fn sync_state(&mut self, sync: impl FnOnce(&mut [f32]) -> Result<()>) -> Result<()> {
+        let tensors: Vec<Tensor> = self
+            .params
+            .iter()
+            .map(|(_, p)| p.as_tensor().clone())
+            .chain(self.m.iter().cloned())
+            .chain(self.v.iter().cloned())
+            .collect();
+        let mut flat = Vec::new();
+        for t in &tensors {
+            flat.extend(
+                t.flatten_all()?
+                    .to_dtype(candle_core::DType::F32)?
+                    .to_vec1::<f32>()?,
+            );
+        }
+        sync(&mut flat)?;
+        let mut at = 0;
+        let k = self.params.len();
+        for (i, t) in tensors.iter().enumerate() {
+            let n = t.elem_count();
+            let new = Tensor::from_slice(&flat[at..at + n], t.shape(), t.device())?
+                .to_dtype(t.dtype())?;
+            at += n;
+            match i {
+                i if i < k => self.params[i].1.set(&new)?,
+                i if i < 2 * k => self.m[i - k] = new,
+                i => self.v[i - 2 * k] = new,
+            }
+        }
+        Ok(())
+    }
+
     /// One update with learning rate `lr` from the gradients of `loss`.
     pub fn backward_step(&mut self, loss: &Tensor, lr: f64) -> Result<()> {
         let grads = loss.backward()?;
