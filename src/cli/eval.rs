@@ -23,11 +23,11 @@ pub struct Args {
     /// shipped GPS+compass policy), `expert` (BASELINE with the true pose: the shortest-path
     /// follower under the same actuation noise, the ceiling for any policy) or a policy
     /// weights folder.
-    #[arg(long, default_value = "dropin")]
+    #[arg(long, default_value = "gps-free")]
     agent: String,
     /// Where a policy's goal input comes from: `vo` (GPS-free dead reckoning by `--vo`) or
-    /// `gps-compass` (the true pose). Default: `vo` for `dropin`, else what the policy was
-    /// trained with.
+    /// `gps-compass` (the true pose). Default: `vo` for `gps-free` and `dropin`, else what the
+    /// policy was trained with.
     #[arg(long, value_enum)]
     goal: Option<GoalArg>,
     /// The frozen stage-I VO of the `vo` goal (weights file or folder).
