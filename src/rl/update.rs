@@ -252,6 +252,15 @@ mod tests {
     use candle_core::DType;
     use candle_nn::{VarBuilder, VarMap};
 
+    /// Adam over every parameter of `vm`.
+    fn adam(vm: &VarMap) -> Optimizer {
+        Optimizer::new(
+            crate::vo::optim::OptimizerKind::Adam,
+            crate::nn::io::named_vars(vm),
+        )
+        .unwrap()
+    }
+
     fn tiny_net() -> (VarMap, PolicyNet) {
         let cfg = PolicyConfig {
             depth_width: 16,
@@ -317,11 +326,7 @@ mod tests {
     fn imitation_updates_learn_the_experts_actions() {
         let (vm, net) = tiny_net();
         let (st, tg) = rollout(&net);
-        let mut opt = Optimizer::new(
-            crate::vo::optim::OptimizerKind::Adam,
-            crate::nn::io::named_vars(&vm),
-        )
-        .unwrap();
+        let mut opt = adam(&vm);
         let cfg = UpdateConfig {
             epochs: 1,
             minibatches: 2,
@@ -452,11 +457,7 @@ mod tests {
         };
         let (vm, net) = tiny_net();
         let (st, tg) = rollout(&net);
-        let mut opt = Optimizer::new(
-            crate::vo::optim::OptimizerKind::Adam,
-            crate::nn::io::named_vars(&vm),
-        )
-        .unwrap();
+        let mut opt = adam(&vm);
         update(
             &net,
             &mut opt,
@@ -484,11 +485,7 @@ mod tests {
                     s.spawn(move || {
                         let (vm, net) = tiny_net();
                         let (part, ptg) = subset(st, tg, &envs);
-                        let mut opt = Optimizer::new(
-                            crate::vo::optim::OptimizerKind::Adam,
-                            crate::nn::io::named_vars(&vm),
-                        )
-                        .unwrap();
+                        let mut opt = adam(&vm);
                         let comm = Threads { rank, slots };
                         update_dist(
                             &net,
@@ -530,11 +527,7 @@ mod tests {
     fn a_frozen_visual_encoder_keeps_its_weights_while_the_rest_learns() {
         let (vm, net) = tiny_net();
         let (st, tg) = rollout(&net);
-        let mut opt = Optimizer::new(
-            crate::vo::optim::OptimizerKind::Adam,
-            crate::nn::io::named_vars(&vm),
-        )
-        .unwrap();
+        let mut opt = adam(&vm);
         let snapshot = || -> std::collections::BTreeMap<String, Vec<f32>> {
             vm.data()
                 .lock()
@@ -578,11 +571,7 @@ mod tests {
     fn the_gradient_norm_clip_scales_to_the_limit() {
         let (vm, net) = tiny_net();
         let (st, _) = rollout(&net);
-        let opt = Optimizer::new(
-            crate::vo::optim::OptimizerKind::Adam,
-            crate::nn::io::named_vars(&vm),
-        )
-        .unwrap();
+        let opt = adam(&vm);
         let dev = Device::Cpu;
         let envs: Vec<usize> = (0..st.envs).collect();
         let (h, w) = (net.cfg.depth_height, net.cfg.depth_width);
