@@ -11,7 +11,7 @@
 //! reckoned by the VO): never the true pose, and not the AIM's own predictions.
 
 use super::cells::{CellsConfig, HeadDirectionCells, PlaceCells};
-use crate::policy::net::{ACTIONS, NO_ACTION};
+use crate::policy::net::ACTIONS;
 use candle_core::{Module, Result, Tensor, D};
 use candle_nn::{linear, linear_no_bias, Embedding, Linear, VarBuilder};
 use serde::{Deserialize, Serialize};
@@ -71,7 +71,7 @@ impl AimState {
 
 /// T steps of B episodes, time-major (`t * B + b`).
 pub struct AimInput<'a> {
-    /// (T * B,) u32 previous-action ids ([`NO_ACTION`] at an episode's start).
+    /// (T * B,) u32 previous-action ids ([`NO_ACTION`](crate::policy::net::NO_ACTION) at an episode's start).
     pub prev_action: &'a Tensor,
     /// (T * B,) u32: 1 where the previous step collided.
     pub collided: &'a Tensor,
@@ -236,15 +236,11 @@ impl AimNet {
     }
 }
 
-/// The previous-action id of the AIM (the policy's convention).
-pub fn action_id(prev: Option<sim::agent::Action>) -> u32 {
-    prev.map_or(NO_ACTION, |a| a.id() as u32)
-}
-
 #[cfg(test)]
 mod tests {
     use super::*;
     use crate::nn::init::SeededVarMap;
+    use crate::policy::net::NO_ACTION;
     use candle_core::{DType, Device};
     use candle_nn::VarMap;
 

@@ -144,6 +144,32 @@ mod mpi_comm {
     }
 }
 
+/// Fails unless every worker holds the same weights (within float rounding of the mean).
+pub fn check_workers_agree(vm: &candle_nn::VarMap, comm: &dyn Comm) -> Result<()> {
+    let mut flat = Vec::new();
+    {
+        let data = vm.data().lock().expect("var map lock");
+        let mut names: Vec<&String> = data.keys().collect();
+        names.sort();
+        for k in names {
+            flat.extend(data[k].flatten_all()?.to_vec1::<f32>()?);
+        }
+    }
+    let mut mean = flat.clone();
+    comm.all_reduce_mean(&mut mean)?;
+    let off = flat
+        .iter()
+        .zip(&mean)
+        .any(|(a, m)| (a - m).abs() > 1e-6 * (1.0 + m.abs()));
+    let disagreeing = comm.sum_u64(off as u64)?;
+    anyhow::ensure!(
+        disagreeing == 0,
+        "{disagreeing} of {} workers ended with other weights than the rest",
+        comm.size()
+    );
+    Ok(())
+}
+
 #[cfg(test)]
 mod tests {
     use super::*;

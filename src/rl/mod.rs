@@ -5,6 +5,7 @@
 //! keep algorithm, storage and runner apart.
 
 pub mod dist;
+mod envs;
 pub mod gae;
 pub mod minibatch;
 pub mod ppo_loss;

@@ -8,6 +8,7 @@
 //! labelled GPS+compass baseline (the oracle), and nothing it trains is GPS-free.
 
 use super::dist::Comm;
+use super::envs::{aim_rows, aim_tensors, observe, step_values, vo_yaw, Envs};
 use super::gae::{gae, Rollout};
 use super::replay::Replay;
 use super::run_folder::{plot_curves, read_rows, Folder, Row, TrainState, CSV_HEADER};
@@ -19,7 +20,7 @@ use crate::nn::init::SeededVarMap;
 use crate::nn::io::named_vars;
 use crate::policy::config::{GoalSensor, PolicyMeta, TrainPolicyConfig};
 use crate::policy::net::AimInputs;
-use crate::policy::obs::{action_id, choose, goal_features, normalise_depth, StepTensors};
+use crate::policy::obs::{choose, StepTensors};
 use crate::policy::vo_goal::VoGoalSensor;
 use crate::policy::{PolicyNet, RecurrentState};
 use crate::progress::Progress;
@@ -29,7 +30,7 @@ use anyhow::{bail, Context, Result};
 use candle_core::{DType, Device, Tensor};
 use candle_nn::{VarBuilder, VarMap};
 use sim::agent::Action;
-use sim::env::{BatchEnv, EnvConfig, NavEnv, StepOutcome};
+use sim::env::{EnvConfig, StepOutcome};
 use sim::nav::ShortestPathFollower;
 use sim::render::CameraSpec;
 use sim::rng::Rng;
@@ -51,215 +52,6 @@ struct Finished {
     spl: f32,
     soft_spl: f32,
     distance: f32,
-}
-
-/// The environments of a run and everything per environment the runner carries between steps.
-struct Envs<'a> {
-    set: &'a EpisodeSet,
-    config: EnvConfig,
-    batch: BatchEnv,
-    /// Each environment's running reward sum.
-    reward_sum: Vec<f32>,
-    /// Drawing the next episode of each slot.
-    rng: Rng,
-    seed: u64,
-    started: u64,
-    /// The GPS-free goal sensor (`goal_sensor = "vo"`) and each environment's current goal
-    /// from it (rho, phi), updated once per step from the VO camera's view.
-    vo: Option<VoGoalSensor>,
-    vo_goal: Vec<[f32; 2]>,
-    /// The yaw the VO integrated since each episode's start (the AIM's head-direction target).
-    vo_yaw: Vec<f32>,
-}
-
-impl<'a> Envs<'a> {
-    fn new(
-        set: &'a EpisodeSet,
-        config: EnvConfig,
-        n: usize,
-        seed: u64,
-        vo: Option<VoGoalSensor>,
-    ) -> Result<Self> {
-        let mut rng = Rng::derive(seed, 0xe915);
-        let mut started = 0;
-        let mut envs = Vec::with_capacity(n);
-        for _ in 0..n {
-            envs.push(Self::draw(set, &config, &mut rng, seed, started)?);
-            started += 1;
-        }
-        let views = vo.iter().map(|v| v.camera()).collect();
-        let mut envs = Self {
-            set,
-            config,
-            batch: BatchEnv::new(envs).with_views(views),
-            reward_sum: vec![0.0; n],
-            rng,
-            seed,
-            started,
-            vo,
-            vo_goal: vec![[0.0; 2]; n],
-            vo_yaw: vec![0.0; n],
-        };
-        if let Some(vo) = &mut envs.vo {
-            for i in 0..n {
-                vo.reset(i);
-            }
-        }
-        envs.update_vo_goals(&vec![true; n])?;
-        Ok(envs)
-    }
-
-    /// Moves the VO goal of the environments `active` on by their latest frames (a first frame
-    /// gives the static start goal). Nothing without a VO goal sensor.
-    fn update_vo_goals(&mut self, active: &[bool]) -> Result<()> {
-        let Some(vo) = &mut self.vo else {
-            return Ok(());
-        };
-        let v = &self.batch.views[0];
-        let p = v.camera.width * v.camera.height;
-        let frames: Vec<(&[u8], &[f32])> = (0..self.batch.envs.len())
-            .map(|i| {
-                (
-                    &v.rgb[i * p * 3..(i + 1) * p * 3],
-                    &v.depth_m[i * p..(i + 1) * p],
-                )
-            })
-            .collect();
-        let start: Vec<[f32; 2]> = self
-            .batch
-            .envs
-            .iter()
-            .map(|e| e.proprio().pointgoal)
-            .collect();
-        let goals = vo.goals(&frames, &start, active)?;
-        for (i, g) in goals.into_iter().enumerate() {
-            if active[i] {
-                self.vo_goal[i] = g;
-                self.vo_yaw[i] = vo.yaw(i);
-            }
-        }
-        Ok(())
-    }
-
-    fn draw(
-        set: &EpisodeSet,
-        config: &EnvConfig,
-        rng: &mut Rng,
-        seed: u64,
-        started: u64,
-    ) -> Result<NavEnv> {
-        let ep = &set.episodes[rng.below(set.episodes.len())];
-        let actuation_seed = Rng::derive(seed, 0xac70_0000 ^ started).next_u64();
-        Ok(NavEnv::new(
-            set.scenes[&ep.scene_id].clone(),
-            config.clone(),
-            ep,
-            actuation_seed,
-        )?)
-    }
-
-    fn restart(&mut self, i: usize) -> Result<()> {
-        let env = Self::draw(
-            self.set,
-            &self.config,
-            &mut self.rng,
-            self.seed,
-            self.started,
-        )?;
-        self.started += 1;
-        self.batch.replace(i, env);
-        self.reward_sum[i] = 0.0;
-        if let Some(vo) = &mut self.vo {
-            vo.reset(i);
-            let only: Vec<bool> = (0..self.batch.envs.len()).map(|k| k == i).collect();
-            self.update_vo_goals(&only)?;
-        }
-        Ok(())
-    }
-}
-
-/// The goal input of environment `i` for the run's goal sensor.
-fn goal_of(sensor: GoalSensor, envs: &Envs, i: usize) -> [f32; 3] {
-    match sensor {
-        // BASELINE with the true pose (the oracle being trained).
-        GoalSensor::GpsCompass => {
-            goal_features(envs.batch.envs[i].oracle_pointgoal_with_gps_compass())
-        }
-        GoalSensor::Vo => goal_features(envs.vo_goal[i]),
-    }
-}
-
-/// Writes the policy inputs of every environment (or only `which`) into `depth` and `goal`.
-fn observe(
-    envs: &Envs,
-    sensor: GoalSensor,
-    which: &[usize],
-    depth: &mut [f32],
-    goal: &mut [f32],
-    prev: &mut [u32],
-) {
-    let px = envs.config.camera.width * envs.config.camera.height;
-    for (k, &i) in which.iter().enumerate() {
-        let e = &envs.batch.envs[i];
-        normalise_depth(
-            &envs.batch.depth_m[i * px..(i + 1) * px],
-            &mut depth[k * px..(k + 1) * px],
-        );
-        goal[k * 3..k * 3 + 3].copy_from_slice(&goal_of(sensor, envs, i));
-        prev[k] = action_id(e.proprio().prev_action);
-    }
-}
-
-/// The AIM's inputs of the environments `which` beside the previous action: the collision flag
-/// and the place code of the static start-relative goal (the agent's own inputs, no true pose).
-fn aim_inputs(
-    net: &PolicyNet,
-    envs: &Envs,
-    which: &[usize],
-    dev: &Device,
-) -> Result<Option<(Tensor, Tensor)>> {
-    let Some(aim) = &net.aim else {
-        return Ok(None);
-    };
-    let k = which.len();
-    let mut collided = Vec::with_capacity(k);
-    let mut place = Vec::with_capacity(k * aim.place.len());
-    for &i in which {
-        let p = envs.batch.envs[i].proprio();
-        collided.push(p.collided as u32);
-        place.extend(aim.place.code(goal_point(p.pointgoal)));
-    }
-    Ok(Some((
-        Tensor::from_vec(collided, k, dev)?,
-        Tensor::from_vec(place, (k, aim.place.len()), dev)?,
-    )))
-}
-
-/// Values (and the state they leave) of one step for the environments `which`.
-fn step_values(
-    net: &PolicyNet,
-    envs: &Envs,
-    sensor: GoalSensor,
-    which: &[usize],
-    state: &RecurrentState,
-    dev: &Device,
-) -> Result<Vec<f32>> {
-    let px = envs.config.camera.width * envs.config.camera.height;
-    let n = which.len();
-    let (mut d, mut g, mut p) = (vec![0.0; n * px], vec![0.0; n * 3], vec![0; n]);
-    observe(envs, sensor, which, &mut d, &mut g, &mut p);
-    let cam = &envs.config.camera;
-    let x = StepTensors::new(d, g, p, vec![0.0; n], (cam.height, cam.width), dev)?;
-    let idx = Tensor::from_vec(which.iter().map(|&i| i as u32).collect::<Vec<_>>(), n, dev)?;
-    let sub = state.select(&idx)?;
-    let aim = aim_inputs(net, envs, which, dev)?;
-    let mut input = x.input();
-    input.aim = aim.as_ref().map(|(c, p)| AimInputs {
-        collided: c,
-        start_place: p,
-    });
-    let out = net.forward(&input, &sub)?;
-    Ok(out.values.flatten_all()?.to_vec1::<f32>()?)
 }
 
 fn lerp(a: f64, b: f64, t: f64) -> f64 {
@@ -500,19 +292,19 @@ pub fn train_with(cfg: &TrainPolicyConfig, out: &Path, comm: &dyn Comm) -> Resul
                 (camera.height, camera.width),
                 &dev,
             )?;
-            let aim = aim_inputs(&net, &envs, &all, &dev)?;
-            if let (Some((c, p)), Some(a)) = (&aim, &net.aim) {
-                storage.collided[row..row + n].copy_from_slice(&c.to_vec1::<u32>()?);
+            let rows = aim_rows(&net, &envs, &all);
+            if let (Some((c, p)), Some(a)) = (&rows, &net.aim) {
+                storage.collided[row..row + n].copy_from_slice(c);
                 let cells = a.place.len();
-                storage.start_place[row * cells..(row + n) * cells]
-                    .copy_from_slice(&p.flatten_all()?.to_vec1::<f32>()?);
+                storage.start_place[row * cells..(row + n) * cells].copy_from_slice(p);
                 for i in 0..n {
                     // L_vc's targets: the VO-integrated pose, never the true one.
-                    let (pc, hc) = a.targets(goal_point(envs.vo_goal[i]), envs.vo_yaw[i]);
+                    let (pc, hc) = a.targets(goal_point(envs.vo_goal[i]), vo_yaw(&envs, i));
                     storage.place_target[row + i] = pc;
                     storage.head_target[row + i] = hc;
                 }
             }
+            let aim = rows.map(|(c, p)| aim_tensors(c, p, &dev)).transpose()?;
             let mut input = x.input();
             input.aim = aim.as_ref().map(|(c, p)| AimInputs {
                 collided: c,
@@ -711,7 +503,7 @@ pub fn train_with(cfg: &TrainPolicyConfig, out: &Path, comm: &dyn Comm) -> Resul
     }
     progress.finish(state.frames as usize);
     if workers > 1 {
-        check_workers_agree(&vm, comm)?;
+        super::dist::check_workers_agree(&vm, comm)?;
         if rank == 0 {
             eprintln!("train-policy: the {workers} workers' weights agree");
         }
@@ -721,32 +513,6 @@ pub fn train_with(cfg: &TrainPolicyConfig, out: &Path, comm: &dyn Comm) -> Resul
         folder.dir.join("model.safetensors"),
     )?;
     Ok(state)
-}
-
-/// Fails unless every worker holds the same weights (within float rounding of the mean).
-fn check_workers_agree(vm: &VarMap, comm: &dyn Comm) -> Result<()> {
-    let mut flat = Vec::new();
-    {
-        let data = vm.data().lock().expect("var map lock");
-        let mut names: Vec<&String> = data.keys().collect();
-        names.sort();
-        for k in names {
-            flat.extend(data[k].flatten_all()?.to_vec1::<f32>()?);
-        }
-    }
-    let mut mean = flat.clone();
-    comm.all_reduce_mean(&mut mean)?;
-    let off = flat
-        .iter()
-        .zip(&mean)
-        .any(|(a, m)| (a - m).abs() > 1e-6 * (1.0 + m.abs()));
-    let disagreeing = comm.sum_u64(off as u64)?;
-    anyhow::ensure!(
-        disagreeing == 0,
-        "{disagreeing} of {} workers ended with other weights than the rest",
-        comm.size()
-    );
-    Ok(())
 }
 
 /// The log-probability of action `a` under `logits`.

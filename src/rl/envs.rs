@@ -1,0 +1,245 @@
+//! The environments of a `train-policy` run: a batch stepped together (one render call per step,
+//! the VO's camera as an extra view for a GPS-free run), fresh episodes drawn as others end, and
+//! the policy's (and the AIM's) inputs read out of them for the goal sensor of the run.
+
+use crate::eval::drift::goal_point;
+use crate::eval::episodes::EpisodeSet;
+use crate::policy::config::GoalSensor;
+use crate::policy::net::AimInputs;
+use crate::policy::obs::{action_id, goal_features, normalise_depth, StepTensors};
+use crate::policy::vo_goal::VoGoalSensor;
+use crate::policy::{PolicyNet, RecurrentState};
+use anyhow::Result;
+use candle_core::{Device, Tensor};
+use sim::env::{BatchEnv, EnvConfig, NavEnv};
+use sim::rng::Rng;
+
+/// The environments of a run and everything per environment the runner carries between steps.
+pub(super) struct Envs<'a> {
+    pub(super) set: &'a EpisodeSet,
+    pub(super) config: EnvConfig,
+    pub(super) batch: BatchEnv,
+    /// Each environment's running reward sum.
+    pub(super) reward_sum: Vec<f32>,
+    /// Drawing the next episode of each slot.
+    pub(super) rng: Rng,
+    pub(super) seed: u64,
+    pub(super) started: u64,
+    /// The GPS-free goal sensor (`goal_sensor = "vo"`) and each environment's current goal
+    /// from it (rho, phi), updated once per step from the VO camera's view.
+    pub(super) vo: Option<VoGoalSensor>,
+    pub(super) vo_goal: Vec<[f32; 2]>,
+}
+
+impl<'a> Envs<'a> {
+    pub(super) fn new(
+        set: &'a EpisodeSet,
+        config: EnvConfig,
+        n: usize,
+        seed: u64,
+        vo: Option<VoGoalSensor>,
+    ) -> Result<Self> {
+        let mut rng = Rng::derive(seed, 0xe915);
+        let mut started = 0;
+        let mut envs = Vec::with_capacity(n);
+        for _ in 0..n {
+            envs.push(Self::draw(set, &config, &mut rng, seed, started)?);
+            started += 1;
+        }
+        let views = vo.iter().map(|v| v.camera()).collect();
+        let mut envs = Self {
+            set,
+            config,
+            batch: BatchEnv::new(envs).with_views(views),
+            reward_sum: vec![0.0; n],
+            rng,
+            seed,
+            started,
+            vo,
+            vo_goal: vec![[0.0; 2]; n],
+        };
+        if let Some(vo) = &mut envs.vo {
+            for i in 0..n {
+                vo.reset(i);
+            }
+        }
+        envs.update_vo_goals(&vec![true; n])?;
+        Ok(envs)
+    }
+
+    /// Moves the VO goal of the environments `active` on by their latest frames (a first frame
+    /// gives the static start goal). Nothing without a VO goal sensor.
+    pub(super) fn update_vo_goals(&mut self, active: &[bool]) -> Result<()> {
+        let Some(vo) = &mut self.vo else {
+            return Ok(());
+        };
+        let v = &self.batch.views[0];
+        let p = v.camera.width * v.camera.height;
+        let frames: Vec<(&[u8], &[f32])> = (0..self.batch.envs.len())
+            .map(|i| {
+                (
+                    &v.rgb[i * p * 3..(i + 1) * p * 3],
+                    &v.depth_m[i * p..(i + 1) * p],
+                )
+            })
+            .collect();
+        let start: Vec<[f32; 2]> = self
+            .batch
+            .envs
+            .iter()
+            .map(|e| e.proprio().pointgoal)
+            .collect();
+        let goals = vo.goals(&frames, &start, active)?;
+        for (i, g) in goals.into_iter().enumerate() {
+            if active[i] {
+                self.vo_goal[i] = g;
+            }
+        }
+        Ok(())
+    }
+
+    fn draw(
+        set: &EpisodeSet,
+        config: &EnvConfig,
+        rng: &mut Rng,
+        seed: u64,
+        started: u64,
+    ) -> Result<NavEnv> {
+        let ep = &set.episodes[rng.below(set.episodes.len())];
+        let actuation_seed = Rng::derive(seed, 0xac70_0000 ^ started).next_u64();
+        Ok(NavEnv::new(
+            set.scenes[&ep.scene_id].clone(),
+            config.clone(),
+            ep,
+            actuation_seed,
+        )?)
+    }
+
+    pub(super) fn restart(&mut self, i: usize) -> Result<()> {
+        let env = Self::draw(
+            self.set,
+            &self.config,
+            &mut self.rng,
+            self.seed,
+            self.started,
+        )?;
+        self.started += 1;
+        self.batch.replace(i, env);
+        self.reward_sum[i] = 0.0;
+        if let Some(vo) = &mut self.vo {
+            vo.reset(i);
+            let only: Vec<bool> = (0..self.batch.envs.len()).map(|k| k == i).collect();
+            self.update_vo_goals(&only)?;
+        }
+        Ok(())
+    }
+}
+
+/// The goal input of environment `i` for the run's goal sensor.
+pub(super) fn goal_of(sensor: GoalSensor, envs: &Envs, i: usize) -> [f32; 3] {
+    match sensor {
+        // BASELINE with the true pose (the oracle being trained).
+        GoalSensor::GpsCompass => {
+            goal_features(envs.batch.envs[i].oracle_pointgoal_with_gps_compass())
+        }
+        GoalSensor::Vo => goal_features(envs.vo_goal[i]),
+    }
+}
+
+/// Writes the policy inputs of every environment (or only `which`) into `depth` and `goal`.
+pub(super) fn observe(
+    envs: &Envs,
+    sensor: GoalSensor,
+    which: &[usize],
+    depth: &mut [f32],
+    goal: &mut [f32],
+    prev: &mut [u32],
+) {
+    let px = envs.config.camera.width * envs.config.camera.height;
+    for (k, &i) in which.iter().enumerate() {
+        let e = &envs.batch.envs[i];
+        normalise_depth(
+            &envs.batch.depth_m[i * px..(i + 1) * px],
+            &mut depth[k * px..(k + 1) * px],
+        );
+        goal[k * 3..k * 3 + 3].copy_from_slice(&goal_of(sensor, envs, i));
+        prev[k] = action_id(e.proprio().prev_action);
+    }
+}
+
+/// The AIM's inputs of the environments `which` beside the previous action: the collision flag
+/// and the place code of the static start-relative goal (the agent's own inputs, no true pose).
+pub(super) fn aim_inputs(
+    net: &PolicyNet,
+    envs: &Envs,
+    which: &[usize],
+    dev: &Device,
+) -> Result<Option<(Tensor, Tensor)>> {
+    aim_rows(net, envs, which)
+        .map(|(c, p)| aim_tensors(c, p, dev))
+        .transpose()
+}
+
+/// [`aim_inputs`] as plain rows: the collision flags and the start place codes, end to end.
+pub(super) fn aim_rows(
+    net: &PolicyNet,
+    envs: &Envs,
+    which: &[usize],
+) -> Option<(Vec<u32>, Vec<f32>)> {
+    let aim = net.aim.as_ref()?;
+    let mut collided = Vec::with_capacity(which.len());
+    let mut place = Vec::with_capacity(which.len() * aim.place.len());
+    for &i in which {
+        let p = envs.batch.envs[i].proprio();
+        collided.push(p.collided as u32);
+        place.extend(aim.place.code(goal_point(p.pointgoal)));
+    }
+    Some((collided, place))
+}
+
+/// The rows of [`aim_rows`] as the tensors the policy takes.
+pub(super) fn aim_tensors(
+    collided: Vec<u32>,
+    place: Vec<f32>,
+    dev: &Device,
+) -> Result<(Tensor, Tensor)> {
+    let k = collided.len();
+    let cells = place.len() / k.max(1);
+    Ok((
+        Tensor::from_vec(collided, k, dev)?,
+        Tensor::from_vec(place, (k, cells), dev)?,
+    ))
+}
+
+/// Values (and the state they leave) of one step for the environments `which`.
+pub(super) fn step_values(
+    net: &PolicyNet,
+    envs: &Envs,
+    sensor: GoalSensor,
+    which: &[usize],
+    state: &RecurrentState,
+    dev: &Device,
+) -> Result<Vec<f32>> {
+    let px = envs.config.camera.width * envs.config.camera.height;
+    let n = which.len();
+    let (mut d, mut g, mut p) = (vec![0.0; n * px], vec![0.0; n * 3], vec![0; n]);
+    observe(envs, sensor, which, &mut d, &mut g, &mut p);
+    let cam = &envs.config.camera;
+    let x = StepTensors::new(d, g, p, vec![0.0; n], (cam.height, cam.width), dev)?;
+    let idx = Tensor::from_vec(which.iter().map(|&i| i as u32).collect::<Vec<_>>(), n, dev)?;
+    let sub = state.select(&idx)?;
+    let aim = aim_inputs(net, envs, which, dev)?;
+    let mut input = x.input();
+    input.aim = aim.as_ref().map(|(c, p)| AimInputs {
+        collided: c,
+        start_place: p,
+    });
+    let out = net.forward(&input, &sub)?;
+    Ok(out.values.flatten_all()?.to_vec1::<f32>()?)
+}
+
+/// The yaw the VO integrated since environment `i`'s episode started (the AIM's head-direction
+/// target); 0 without a VO goal sensor.
+pub(super) fn vo_yaw(envs: &Envs, i: usize) -> f32 {
+    envs.vo.as_ref().map_or(0.0, |v| v.yaw(i))
+}

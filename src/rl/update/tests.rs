@@ -1,0 +1,359 @@
+//! `rl::update`'s tests: imitation learns the expert, the clip, a frozen encoder, and the
+//! workers' all-reduced update against one update over their union.
+
+use super::*;
+use crate::nn::init::SeededVarMap;
+use crate::policy::{PolicyConfig, RecurrentState};
+use candle_core::DType;
+use candle_nn::{VarBuilder, VarMap};
+
+/// Adam over every parameter of `vm`.
+fn adam(vm: &VarMap) -> Optimizer {
+    Optimizer::new(
+        crate::vo::optim::OptimizerKind::Adam,
+        crate::nn::io::named_vars(vm),
+    )
+    .unwrap()
+}
+
+fn tiny_net() -> (VarMap, PolicyNet) {
+    let cfg = PolicyConfig {
+        depth_width: 16,
+        depth_height: 12,
+        encoder_width: 8,
+        encoder_groups: 4,
+        compressed_features: 32,
+        visual_features: 16,
+        goal_features: 8,
+        action_features: 8,
+        aim_features: 0,
+        hidden: 16,
+        layers: 1,
+        aim: None,
+    };
+    let vm = VarMap::new();
+    let vb = VarBuilder::from_backend(
+        Box::new(SeededVarMap::new(vm.clone(), 2)),
+        DType::F32,
+        Device::Cpu,
+    );
+    let net = PolicyNet::new(vb, &cfg).unwrap();
+    (vm, net)
+}
+
+/// A rollout whose expert turns left when the goal lies left (sin phi > 0) and right
+/// otherwise, with an episode ending inside it.
+fn rollout(net: &PolicyNet) -> (RolloutStorage, Targets) {
+    let (t, n) = (6, 4);
+    let px = net.cfg.depth_width * net.cfg.depth_height;
+    let mut st = RolloutStorage::new(t, n, px);
+    st.begin(
+        RecurrentState::zeros(&net.cfg, n, &Device::Cpu).unwrap(),
+        vec![true; n],
+    );
+    let mut rng = Rng::new(9);
+    for v in st.depth.iter_mut() {
+        *v = rng.uniform() as f32;
+    }
+    for i in 0..t * n {
+        let phi = rng.range(-3.0, 3.0) as f32;
+        st.goal[i * 3..i * 3 + 3].copy_from_slice(&[2.0, phi.cos(), phi.sin()]);
+        st.expert[i] = if phi > 0.0 { 2 } else { 3 };
+        st.actions[i] = st.expert[i];
+        st.log_probs[i] = -(4f32).ln();
+        st.prev_action[i] = 1;
+    }
+    st.terminated[2][1] = true;
+    st.len = t;
+    let zeros = vec![vec![0.0; n]; t];
+    (
+        st,
+        Targets {
+            advantages: zeros.clone(),
+            returns: zeros,
+        },
+    )
+}
+
+/// Imitation updates learn the expert: the cross-entropy falls and agreement rises; the
+/// gradient norm is reported before the clip, which keeps every step bounded.
+#[test]
+fn imitation_updates_learn_the_experts_actions() {
+    let (vm, net) = tiny_net();
+    let (st, tg) = rollout(&net);
+    let mut opt = adam(&vm);
+    let cfg = UpdateConfig {
+        epochs: 1,
+        minibatches: 2,
+        max_grad_norm: 0.5,
+        ppo_weight: 0.0,
+        imitation_weight: 1.0,
+        ..UpdateConfig::default()
+    };
+    let mut rng = Rng::new(1);
+    let first = update(&net, &mut opt, 3e-3, &cfg, &st, &tg, &mut rng, &Device::Cpu).unwrap();
+    let mut last = first.clone();
+    for _ in 0..60 {
+        last = update(&net, &mut opt, 3e-3, &cfg, &st, &tg, &mut rng, &Device::Cpu).unwrap();
+    }
+    assert!(
+        last.imitation_loss < 0.5 * first.imitation_loss,
+        "cross-entropy {} -> {}",
+        first.imitation_loss,
+        last.imitation_loss
+    );
+    assert!(
+        last.expert_agreement > 0.9,
+        "agreement {}",
+        last.expert_agreement
+    );
+    assert_eq!(first.samples, 24);
+    assert!(first.grad_norm > 0.0);
+}
+
+/// The clip: after `clip_grad_norm` the gradient's global norm is the limit.
+/// Environments `envs` of a rollout and its targets.
+fn subset(st: &RolloutStorage, tg: &Targets, envs: &[usize]) -> (RolloutStorage, Targets) {
+    let (t, px) = (st.steps, st.pixels);
+    let mut out = RolloutStorage::new(t, envs.len(), px);
+    let idx = Tensor::from_vec(
+        envs.iter().map(|&e| e as u32).collect::<Vec<_>>(),
+        envs.len(),
+        &Device::Cpu,
+    )
+    .unwrap();
+    out.begin(
+        st.start_state.as_ref().unwrap().select(&idx).unwrap(),
+        envs.iter().map(|&e| st.done_before[e]).collect(),
+    );
+    for s in 0..t {
+        for (k, &e) in envs.iter().enumerate() {
+            let (a, b) = (s * st.envs + e, s * envs.len() + k);
+            out.depth[b * px..(b + 1) * px].copy_from_slice(&st.depth[a * px..(a + 1) * px]);
+            out.goal[b * 3..b * 3 + 3].copy_from_slice(&st.goal[a * 3..a * 3 + 3]);
+            out.prev_action[b] = st.prev_action[a];
+            out.actions[b] = st.actions[a];
+            out.log_probs[b] = st.log_probs[a];
+            out.values[b] = st.values[a];
+            out.expert[b] = st.expert[a];
+            out.rewards[s][k] = st.rewards[s][e];
+            out.terminated[s][k] = st.terminated[s][e];
+            out.truncated[s][k] = st.truncated[s][e];
+        }
+    }
+    out.len = t;
+    let pick = |g: &Vec<Vec<f32>>| -> Vec<Vec<f32>> {
+        g.iter()
+            .map(|row| envs.iter().map(|&e| row[e]).collect())
+            .collect()
+    };
+    let tg = Targets {
+        advantages: pick(&tg.advantages),
+        returns: pick(&tg.returns),
+    };
+    (out, tg)
+}
+
+/// Workers as threads of one process: the all-reduce through shared slots and a barrier.
+struct Threads {
+    rank: usize,
+    slots: std::sync::Arc<(std::sync::Mutex<Vec<Vec<f32>>>, std::sync::Barrier)>,
+}
+
+impl Comm for Threads {
+    fn rank(&self) -> usize {
+        self.rank
+    }
+    fn size(&self) -> usize {
+        2
+    }
+    fn all_reduce_mean(&self, buf: &mut [f32]) -> Result<()> {
+        let (slots, barrier) = &*self.slots;
+        slots.lock().unwrap()[self.rank] = buf.to_vec();
+        barrier.wait();
+        {
+            let all = slots.lock().unwrap();
+            for (i, b) in buf.iter_mut().enumerate() {
+                *b = (all[0][i] + all[1][i]) / 2.0;
+            }
+        }
+        barrier.wait();
+        Ok(())
+    }
+    fn broadcast_from_first(&self, _buf: &mut [f32]) -> Result<()> {
+        unimplemented!("not used here")
+    }
+    fn sum_u64(&self, _x: u64) -> Result<u64> {
+        unimplemented!("not used here")
+    }
+}
+
+fn params(vm: &VarMap) -> Vec<f32> {
+    let data = vm.data().lock().unwrap();
+    let mut names: Vec<&String> = data.keys().collect();
+    names.sort();
+    names
+        .iter()
+        .flat_map(|k| data[*k].flatten_all().unwrap().to_vec1::<f32>().unwrap())
+        .collect()
+}
+
+#[test]
+fn data_parallel_updates_equal_one_update_over_the_union() {
+    // PPO and imitation, gradient clip included: two workers with two environments each,
+    // gradients all-reduced, against one worker with all four (one minibatch, so each
+    // step's loss over the union is the mean of the two workers' losses).
+    let cfg = UpdateConfig {
+        epochs: 3,
+        minibatches: 1,
+        max_grad_norm: 0.05,
+        imitation_weight: 0.5,
+        ..UpdateConfig::default()
+    };
+    let (vm, net) = tiny_net();
+    let (st, tg) = rollout(&net);
+    let mut opt = adam(&vm);
+    update(
+        &net,
+        &mut opt,
+        1e-2,
+        &cfg,
+        &st,
+        &tg,
+        &mut Rng::new(5),
+        &Device::Cpu,
+    )
+    .unwrap();
+    let union = params(&vm);
+
+    let slots = std::sync::Arc::new((
+        std::sync::Mutex::new(vec![vec![]; 2]),
+        std::sync::Barrier::new(2),
+    ));
+    let workers: Vec<Vec<f32>> = std::thread::scope(|s| {
+        let handles: Vec<_> = [[0usize, 1], [2, 3]]
+            .into_iter()
+            .enumerate()
+            .map(|(rank, envs)| {
+                let slots = slots.clone();
+                let (st, tg, cfg) = (&st, &tg, &cfg);
+                s.spawn(move || {
+                    let (vm, net) = tiny_net();
+                    let (part, ptg) = subset(st, tg, &envs);
+                    let mut opt = adam(&vm);
+                    let comm = Threads { rank, slots };
+                    update_dist(
+                        &net,
+                        &mut opt,
+                        1e-2,
+                        cfg,
+                        &part,
+                        &ptg,
+                        &mut Rng::new(5),
+                        &Device::Cpu,
+                        &comm,
+                    )
+                    .unwrap();
+                    params(&vm)
+                })
+            })
+            .collect();
+        handles.into_iter().map(|h| h.join().unwrap()).collect()
+    });
+    assert_eq!(workers[0], workers[1], "the workers' weights agree exactly");
+    let max_abs = |a: &[f32], b: &[f32]| {
+        a.iter()
+            .zip(b)
+            .map(|(x, y)| (x - y).abs())
+            .fold(0f32, f32::max)
+    };
+    let moved = max_abs(&union, &params(&tiny_net().0));
+    assert!(moved > 1e-3, "the update moved the weights ({moved})");
+    // Equal up to the summation order's rounding (Adam divides by the gradients' own
+    // size, so rounding in tiny gradients shows at about 1e-4 of the step).
+    let diff = max_abs(&union, &workers[0]);
+    assert!(
+        diff < 1e-3 * moved,
+        "data-parallel differs from the union by {diff} (the update moved {moved})"
+    );
+}
+
+#[test]
+fn a_frozen_visual_encoder_keeps_its_weights_while_the_rest_learns() {
+    let (vm, net) = tiny_net();
+    let (st, tg) = rollout(&net);
+    let mut opt = adam(&vm);
+    let snapshot = || -> std::collections::BTreeMap<String, Vec<f32>> {
+        vm.data()
+            .lock()
+            .unwrap()
+            .iter()
+            .map(|(k, v)| (k.clone(), v.flatten_all().unwrap().to_vec1().unwrap()))
+            .collect()
+    };
+    let before = snapshot();
+    let cfg = UpdateConfig {
+        freeze_visual: true,
+        imitation_weight: 1.0,
+        ..UpdateConfig::default()
+    };
+    update(
+        &net,
+        &mut opt,
+        1e-2,
+        &cfg,
+        &st,
+        &tg,
+        &mut Rng::new(3),
+        &Device::Cpu,
+    )
+    .unwrap();
+    let after = snapshot();
+    let (mut frozen, mut moved) = (0, 0);
+    for (k, v) in &before {
+        let same = v == &after[k];
+        if k.starts_with("visual.") {
+            assert!(same, "{k} changed under freeze_visual");
+            frozen += 1;
+        } else if !same {
+            moved += 1;
+        }
+    }
+    assert!(frozen > 0 && moved > 0, "{frozen} frozen, {moved} moved");
+}
+
+#[test]
+fn the_gradient_norm_clip_scales_to_the_limit() {
+    let (vm, net) = tiny_net();
+    let (st, _) = rollout(&net);
+    let opt = adam(&vm);
+    let dev = Device::Cpu;
+    let envs: Vec<usize> = (0..st.envs).collect();
+    let (h, w) = (net.cfg.depth_height, net.cfg.depth_width);
+    let depth = st
+        .gather_f32(&st.depth, st.pixels, &envs, &dev)
+        .unwrap()
+        .reshape((st.steps * st.envs, 1, h, w))
+        .unwrap();
+    let goal = st.gather_f32(&st.goal, 3, &envs, &dev).unwrap();
+    let prev = st.gather_u32(&st.prev_action, &envs, &dev).unwrap();
+    let resets = Tensor::zeros((st.steps, st.envs), DType::F32, &dev).unwrap();
+    let out = net
+        .forward(
+            &PolicyInput {
+                depth: &depth,
+                goal: &goal,
+                prev_action: &prev,
+                resets: &resets,
+                aim: None,
+            },
+            &st.start_state_of(&envs).unwrap(),
+        )
+        .unwrap();
+    let loss = (out.logits.sqr().unwrap().sum_all().unwrap() * 100.0).unwrap();
+    let mut g = loss.backward().unwrap();
+    let before = opt.clip_grad_norm(&mut g, 0.25).unwrap();
+    assert!(before > 0.25);
+    let after = opt.clip_grad_norm(&mut g, 1e9).unwrap();
+    assert!((after - 0.25).abs() < 1e-4, "norm after the clip {after}");
+}
