@@ -304,31 +304,46 @@ fn distilled_training_runs_on_teacher_motions_without_pose_files() {
     }
 }
 
+/// The coarse-to-fine refinement (two levels) of moving triple `k`'s first step from the true
+/// motion moved by `offset`: (the refined motion, the true motion).
+fn refined_from_offset(
+    data: &VoData,
+    k: usize,
+    offset: [f32; 3],
+    cfg: &uvonav::vo::refine::RefineConfig,
+) -> ([f32; 3], [f32; 3]) {
+    let f = data.triples[k];
+    let truth = data.true_motion(f + 1).unwrap();
+    let start = [
+        truth[0] + offset[0],
+        truth[1] + offset[1],
+        truth[2] + offset[2],
+    ];
+    let (a, b) = (data.cues(f, 1.0), data.cues(f + 1, 1.0));
+    let m = uvonav::vo::refine::pyramid::refine_pose_pyramid(
+        &a,
+        &b,
+        data.width,
+        data.height,
+        data.hfov_deg(),
+        start,
+        cfg,
+        2,
+    );
+    (m, truth)
+}
+
 /// Test-time refinement from a start 2 cm / 0.03 rad off lands within 1 cm and 0.01 rad of the
 /// true motion on rendered pairs (for most steps: textureless views may not constrain it).
 #[test]
 fn refinement_recovers_the_true_motion_from_a_perturbed_start() {
-    use uvonav::vo::refine::pyramid::refine_pose_pyramid;
     use uvonav::vo::refine::RefineConfig;
     let data = VoData::load(&tiny_dataset(), true, None).unwrap();
     let ks = moving_triples(&data);
     let mut good = 0;
     for &k in ks.iter().take(6) {
-        let f = data.triples[k];
-        let truth = data.true_motion(f + 1).unwrap();
-        let start = [truth[0] + 0.02, truth[1] - 0.02, truth[2] + 0.03];
-        let (a, b) = (data.cues(f, 1.0), data.cues(f + 1, 1.0));
-        let cfg = RefineConfig::default();
-        let m = refine_pose_pyramid(
-            &a,
-            &b,
-            data.width,
-            data.height,
-            data.hfov_deg(),
-            start,
-            &cfg,
-            2,
-        );
+        let (m, truth) =
+            refined_from_offset(&data, k, [0.02, -0.02, 0.03], &RefineConfig::default());
         let t_err = ((m[0] - truth[0]).powi(2) + (m[1] - truth[1]).powi(2)).sqrt();
         let r_err = (m[2] - truth[2]).abs();
         let t0 = (0.02f32 * 0.02 * 2.0).sqrt();
@@ -401,5 +416,37 @@ fn multistart_refinement_recovers_a_turn_read_the_wrong_way() {
         2 * good >= turns.len(),
         "only {good} of {} wrong-way turns recovered",
         turns.len()
+    );
+}
+
+/// With the yaw held at the truth (as the walls' heading gives it), the translation-only
+/// refinement keeps the yaw exactly and brings a start 3 cm off each way to within 1 cm of
+/// the true translation, on most steps.
+#[test]
+fn refinement_with_the_yaw_held_solves_the_translation_alone() {
+    use uvonav::vo::refine::RefineConfig;
+    let data = VoData::load(&tiny_dataset(), true, None).unwrap();
+    let ks = moving_triples(&data);
+    let held = RefineConfig {
+        free_yaw: false,
+        ..Default::default()
+    };
+    let (mut good, mut n) = (0, 0);
+    for &k in ks.iter().take(6) {
+        let (m, truth) = refined_from_offset(&data, k, [0.03, -0.03, 0.0], &held);
+        assert_eq!(m[2], truth[2], "step {k}: the held yaw moved");
+        let t_err = ((m[0] - truth[0]).powi(2) + (m[1] - truth[1]).powi(2)).sqrt();
+        assert!(
+            t_err <= 0.03 * 2f32.sqrt() + 1e-4,
+            "step {k} got worse: {m:?} vs {truth:?}"
+        );
+        n += 1;
+        if t_err < 0.01 {
+            good += 1;
+        }
+    }
+    assert!(
+        good >= 4,
+        "only {good} of {n} translations refined to within 1 cm"
     );
 }

@@ -36,6 +36,11 @@ pub struct Args {
     /// Test-time refinement iterations of the VO per step (no labels); 0: the network alone.
     #[arg(long, default_value_t = 10)]
     vo_refine: usize,
+    /// What holds the `vo` goal's heading: `walls` (the VO's yaw pinned to the start frame's
+    /// walls, the Manhattan-world prior read from the depth image; where pinned, the refinement
+    /// solves the translation alone) or `vo` (the VO's yaw alone, as before).
+    #[arg(long, value_enum, default_value = "walls")]
+    heading: super::eval_vo_episodes::HeadingArg,
     /// The split whose episodes run (the episodes `uvonav gen-episodes --split` writes).
     #[arg(long, value_enum, default_value = "val")]
     split: super::SplitArg,
@@ -148,7 +153,7 @@ fn make_agent(a: &Args) -> Result<(Box<dyn Agent>, Option<String>)> {
         )),
         GoalArg::Vo => {
             let weights = crate::paths::existing(&a.vo, "VO weights")?;
-            let odometry = Odometry::load(&weights, a.vo_refine)?;
+            let odometry = Odometry::load(&weights, a.vo_refine)?.with_heading(a.heading.config());
             let name = if a.agent == "dropin" {
                 "dropin"
             } else if trained_on_vo {
@@ -157,9 +162,10 @@ fn make_agent(a: &Args) -> Result<(Box<dyn Agent>, Option<String>)> {
                 "policy+vo"
             };
             let vo = format!(
-                "{} + {} refinement iterations",
+                "{} + {} refinement iterations{}",
                 weights.display(),
-                a.vo_refine
+                a.vo_refine,
+                a.heading.describe()
             );
             let sensor = Box::new(VoGoalSensor::new(odometry));
             Ok((

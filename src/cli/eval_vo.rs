@@ -71,6 +71,17 @@ pub struct Args {
     /// any VO must beat).
     #[arg(long, value_enum, default_value = "vo")]
     estimator: super::eval_vo_episodes::EstimatorArg,
+    /// With --episodes / --scene: what holds the heading (`walls`: the integrated yaw pinned to
+    /// the start frame's walls, the Manhattan-world prior; `vo`: the estimator's yaw alone).
+    #[arg(long, value_enum, default_value = "walls")]
+    heading: super::eval_vo_episodes::HeadingArg,
+    /// With --episodes / --scene: sensor noise on the VO's frames (none, rgb=SIGMA, redwood or
+    /// rgb=SIGMA,redwood), as `uvonav eval --noise`.
+    #[arg(long, default_value = "none")]
+    noise: crate::eval::NoiseSpec,
+    /// With --episodes / --scene: denoise the noisy RGB before the VO reads it.
+    #[arg(long, value_enum)]
+    denoise: Option<crate::eval::Denoise>,
     /// With --episodes / --scene: environments stepped together.
     #[arg(long, default_value_t = 8)]
     envs: usize,
@@ -88,6 +99,9 @@ pub fn run(a: Args) -> Result<()> {
             scene: a.scene,
             limit: a.limit,
             estimator: a.estimator,
+            heading: a.heading,
+            noise: a.noise,
+            denoise: a.denoise,
             envs: a.envs,
             seed: a.seed,
             out: a.out,

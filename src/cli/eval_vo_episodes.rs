@@ -6,7 +6,8 @@
 use super::eval::{episode_set, Split};
 use crate::eval::drift::{DeadReckoning, Estimator};
 use crate::eval::drift_report::{self, DriftSummary};
-use crate::eval::{evaluate, EvalSettings, RunOptions, Sensors, Summary};
+use crate::eval::{evaluate, Denoise, EvalSettings, NoiseSpec, RunOptions, Sensors, Summary};
+use crate::vo::heading::HeadingConfig;
 use crate::vo::odometry::Odometry;
 use anyhow::{Context, Result};
 use sim::env::EnvConfig;
@@ -21,6 +22,29 @@ pub enum EstimatorArg {
     Nominal,
 }
 
+/// What holds the dead-reckoned heading.
+#[derive(Clone, Copy, Debug, PartialEq, Eq, clap::ValueEnum)]
+pub enum HeadingArg {
+    /// The estimator's integrated yaw alone.
+    Vo,
+    /// The integrated yaw pinned to the start frame's walls (`vo::heading`: the Manhattan-world
+    /// prior of indoor scenes, from the depth image; no pose label).
+    Walls,
+}
+
+impl HeadingArg {
+    pub fn config(self) -> Option<HeadingConfig> {
+        (self == HeadingArg::Walls).then(HeadingConfig::default)
+    }
+
+    pub fn describe(self) -> &'static str {
+        match self {
+            HeadingArg::Vo => "",
+            HeadingArg::Walls => ", heading pinned to the walls",
+        }
+    }
+}
+
 pub struct Options {
     pub weights: PathBuf,
     pub refine: usize,
@@ -28,6 +52,10 @@ pub struct Options {
     pub scene: Option<String>,
     pub limit: Option<usize>,
     pub estimator: EstimatorArg,
+    pub heading: HeadingArg,
+    /// Sensor noise on the frames the VO (and the walls) read, and the RGB denoising.
+    pub noise: NoiseSpec,
+    pub denoise: Option<Denoise>,
     pub envs: usize,
     pub seed: u64,
     pub out: PathBuf,
@@ -71,7 +99,8 @@ pub fn run(o: Options) -> Result<()> {
             "the commanded motions (nominal)".to_string(),
         ),
     };
-    let mut agent = DeadReckoning::new(estimator);
+    let what = what + o.heading.describe();
+    let mut agent = DeadReckoning::new(estimator).with_heading(o.heading.config());
     let out = o.out.join(format!("episodes-{label}"));
     // The dead-reckoned tracks live in memory, so a run starts afresh rather than resuming.
     let run_dir = out.join("run");
@@ -84,8 +113,8 @@ pub fn run(o: Options) -> Result<()> {
         episodes: set.episodes.len(),
         agent: format!("expert driving, dead reckoning by {what}"),
         vo: None,
-        noise: Default::default(),
-        denoise: None,
+        noise: o.noise,
+        denoise: o.denoise,
         deterministic: true,
         seed: o.seed,
         actuation: "Proportional x0.5".into(),
@@ -95,7 +124,7 @@ pub fn run(o: Options) -> Result<()> {
         envs: o.envs,
         pictures: 0,
     };
-    let sensors = Sensors::new(Default::default(), None)?;
+    let sensors = Sensors::new(o.noise, o.denoise)?;
     let results = evaluate(
         &mut agent,
         &set,

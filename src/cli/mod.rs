@@ -17,6 +17,8 @@ mod vo_teacher;
 use anyhow::Result;
 use clap::{Parser, Subcommand};
 
+pub use eval_vo_episodes::HeadingArg;
+
 #[derive(Parser)]
 #[command(
     name = "uvonav",

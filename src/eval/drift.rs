@@ -6,6 +6,7 @@
 
 use super::agent::{Agent, ExpertAgent, Observation};
 use crate::se2::{wrap_angle, Motion, Pose2};
+use crate::vo::heading::{wall_direction, HeadingConfig, ManhattanHeading};
 use crate::vo::odometry::Odometry;
 use rayon::prelude::*;
 use sim::agent::{Action, AgentState};
@@ -39,6 +40,7 @@ pub struct Track {
     pub actions: Vec<Action>,
     start: Option<Pose2>,
     prev_cues: Option<Vec<f32>>,
+    heading: ManhattanHeading,
 }
 
 impl Track {
@@ -93,6 +95,8 @@ pub struct DeadReckoning<'a> {
     expert: ExpertAgent,
     estimator: Estimator<'a>,
     camera: CameraSpec,
+    /// The walls' heading prior (None: the estimator's yaw alone).
+    heading: Option<HeadingConfig>,
     slots: Vec<Option<Track>>,
     /// Finished episodes by index.
     pub done: BTreeMap<usize, Track>,
@@ -108,9 +112,16 @@ impl<'a> DeadReckoning<'a> {
             expert: ExpertAgent::default(),
             estimator,
             camera,
+            heading: None,
             slots: vec![],
             done: BTreeMap::new(),
         }
+    }
+
+    /// Pins the estimator's integrated yaw to the walls (`vo::heading`) when Some.
+    pub fn with_heading(mut self, heading: Option<HeadingConfig>) -> Self {
+        self.heading = heading;
+        self
     }
 
     /// Every track, the unfinished ones (cut by the step limit) included.
@@ -144,6 +155,7 @@ impl Agent for DeadReckoning<'_> {
         }
         self.slots[slot] = Some(Track {
             index,
+            heading: ManhattanHeading::new(self.heading.unwrap_or_default()),
             ..Default::default()
         });
     }
@@ -164,19 +176,44 @@ impl Agent for DeadReckoning<'_> {
                 _ => None,
             })
             .collect();
+        let (heading, cam) = (self.heading, &self.camera);
+        let walls: Vec<_> = obs
+            .par_iter()
+            .zip(active)
+            .map(|(o, &on)| {
+                let cfg = heading.as_ref().filter(|_| on)?;
+                wall_direction(o.depth_m, cam.width, cam.height, cam.intrinsics(), cfg)
+            })
+            .collect();
+        let wall = |i: usize| walls[i];
         let mut vo = BTreeMap::new();
         if let Estimator::Vo(v) = &self.estimator {
-            let pairs: Vec<(usize, CuePair)> = self
+            // The earlier frames' cues, taken out of the slots that pair now (replaced below).
+            let prevs: Vec<(usize, Vec<f32>)> = self
                 .slots
-                .iter()
+                .iter_mut()
                 .enumerate()
-                .filter_map(|(i, t)| {
-                    let prev = t.as_ref()?.prev_cues.as_deref()?;
-                    Some((i, (prev, cues[i].as_deref()?)))
-                })
+                .filter(|(i, _)| cues[*i].is_some())
+                .filter_map(|(i, t)| Some((i, t.as_mut()?.prev_cues.take()?)))
+                .collect();
+            let pairs: Vec<(usize, CuePair)> = prevs
+                .iter()
+                .map(|(i, prev)| (*i, (&prev[..], cues[*i].as_deref().expect("filtered"))))
                 .collect();
             let pairs_only: Vec<_> = pairs.iter().map(|p| p.1).collect();
-            for ((i, _), m) in pairs.iter().zip(v.estimate(&pairs_only)?) {
+            // The network's yaw picks the walls' branch; where the walls pin the step's yaw,
+            // the refinement solves the translation alone.
+            let net = v.network(&pairs_only)?;
+            let yaws: Vec<Option<f32>> = pairs
+                .iter()
+                .zip(&net)
+                .map(|((i, _), n)| {
+                    let t = self.slots[*i].as_mut().expect("paired");
+                    let prev_yaw = t.estimated.last().expect("a start pose").yaw;
+                    t.heading.step_yaw(prev_yaw, n.dyaw, wall(*i))
+                })
+                .collect();
+            for ((i, _), m) in pairs.iter().zip(v.refine(&pairs_only, &net, &yaws)) {
                 vo.insert(*i, m);
             }
         }
@@ -192,15 +229,21 @@ impl Agent for DeadReckoning<'_> {
             match t.truth.last().copied() {
                 None => {
                     t.goal = goal_point(obs[i].proprio.pointgoal);
+                    t.heading.start(wall(i));
                     t.estimated.push(Pose2::default());
                 }
                 Some(prev_truth) => {
-                    let m = match &self.estimator {
+                    let e = *t.estimated.last().expect("a start pose");
+                    let mut m = match &self.estimator {
                         Estimator::Vo(_) => vo[&i],
                         Estimator::Nominal => nominal_motion(obs[i].proprio.prev_action),
                         Estimator::Truth => prev_truth.relative(&truth),
                     };
-                    let e = *t.estimated.last().expect("a start pose");
+                    if !matches!(self.estimator, Estimator::Vo(_)) {
+                        if let Some(dyaw) = t.heading.step_yaw(e.yaw, m.dyaw, wall(i)) {
+                            m.dyaw = dyaw;
+                        }
+                    }
                     t.estimated.push(e.compose(m));
                     t.collided.push(obs[i].proprio.collided);
                     t.actions
@@ -248,6 +291,15 @@ mod tests {
     }
 
     fn drift(estimator: Estimator, env: &EnvConfig, n: usize) -> BTreeMap<usize, Track> {
+        drift_with(estimator, None, env, n)
+    }
+
+    fn drift_with(
+        estimator: Estimator,
+        heading: Option<HeadingConfig>,
+        env: &EnvConfig,
+        n: usize,
+    ) -> BTreeMap<usize, Track> {
         let eps = split_episodes(Split::Val, 3, 0, Some(2)).unwrap();
         let set = EpisodeSet::new(eps.into_iter().take(n).collect(), false, "val").unwrap();
         let dir = tempfile::tempdir().unwrap();
@@ -268,7 +320,7 @@ mod tests {
             pictures: 0,
         };
         let sensors = Sensors::new(Default::default(), None).unwrap();
-        let mut agent = DeadReckoning::new(estimator);
+        let mut agent = DeadReckoning::new(estimator).with_heading(heading);
         evaluate(&mut agent, &set, env, &sensors, &settings, &opts).unwrap();
         agent.into_tracks()
     }
@@ -328,5 +380,39 @@ mod tests {
             mean > 0.05,
             "LoCoBot noise makes blind dead reckoning drift: {mean} m"
         );
+    }
+
+    #[test]
+    fn the_walls_hold_the_heading_of_blind_dead_reckoning() {
+        // The commanded motions under LoCoBot noise drift in yaw; pinned to the apartment's
+        // walls (at right angles, as every procedural room) the heading stays near the truth.
+        let free = drift(Estimator::Nominal, &EnvConfig::default(), 4);
+        let walls = drift_with(
+            Estimator::Nominal,
+            Some(HeadingConfig::default()),
+            &EnvConfig::default(),
+            4,
+        );
+        let yaw = |ts: &BTreeMap<usize, Track>| {
+            ts.values().map(|t| t.final_error().1).fold(0f32, f32::max)
+        };
+        assert!(
+            yaw(&free) > 0.05,
+            "blind dead reckoning drifts: {}",
+            yaw(&free)
+        );
+        assert!(
+            yaw(&walls) < 0.01,
+            "the walls pin the heading: {}",
+            yaw(&walls)
+        );
+        for t in walls.values() {
+            assert!(
+                t.heading.used * 2 > t.steps(),
+                "{} of {} steps",
+                t.heading.used,
+                t.steps()
+            );
+        }
     }
 }

@@ -96,9 +96,7 @@ impl PolicyAgent {
                     .vo
                     .as_ref()
                     .context("policy.json of a GPS-free policy names its VO")?;
-                let weights = crate::paths::existing(&v.weights, "the policy's VO weights")?;
-                let odometry = crate::vo::odometry::Odometry::load(&weights, v.refine)?;
-                GoalSource::Vo(Box::new(VoGoalSensor::new(odometry)))
+                GoalSource::Vo(Box::new(VoGoalSensor::new(v.odometry()?)))
             }
         };
         Ok(Self {
@@ -309,7 +307,10 @@ mod tests {
     #[test]
     fn the_drop_in_agent_runs_on_the_vo_without_the_true_pose() {
         let root = Path::new(env!("CARGO_MANIFEST_DIR"));
-        let vo = Odometry::load(&root.join("assets/vo/cpu/model.safetensors"), 0).unwrap();
+        // With the walls' heading and one refinement iteration: the pinned path runs too.
+        let vo = Odometry::load(&root.join("assets/vo/cpu/model.safetensors"), 1)
+            .unwrap()
+            .with_heading(Some(crate::vo::heading::HeadingConfig::default()));
         let policy = PolicyAgent::load(&root.join("assets/policy/oracle-cpu"), "oracle", true)
             .unwrap()
             .with_goal_source(GoalSource::Vo(Box::new(VoGoalSensor::new(vo))), "dropin");
@@ -321,7 +322,7 @@ mod tests {
             source: "test".into(),
             episodes: set.episodes.len(),
             agent: "dropin".into(),
-            vo: Some("shipped, alone".into()),
+            vo: Some("shipped, 1 iteration, walls".into()),
             noise: Default::default(),
             denoise: None,
             deterministic: true,

@@ -28,6 +28,19 @@ pub struct VoSection {
     pub weights: std::path::PathBuf,
     /// Test-time refinement iterations per step (0: the network alone, the fast choice).
     pub refine: usize,
+    /// Pin the dead-reckoned yaw to the start frame's walls (`vo::heading`, the Manhattan-world
+    /// prior; false: the VO's yaw alone, as the runs before it).
+    #[serde(default)]
+    pub walls: bool,
+}
+
+impl VoSection {
+    /// The frozen VO this section names, with its heading prior.
+    pub fn odometry(&self) -> anyhow::Result<crate::vo::odometry::Odometry> {
+        let weights = crate::paths::existing(&self.weights, "the policy's VO weights")?;
+        let heading = self.walls.then(crate::vo::heading::HeadingConfig::default);
+        Ok(crate::vo::odometry::Odometry::load(&weights, self.refine)?.with_heading(heading))
+    }
 }
 
 /// The environments a run trains in.

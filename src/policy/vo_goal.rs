@@ -5,6 +5,7 @@
 
 use crate::eval::drift::goal_point;
 use crate::se2::{Motion, Pose2};
+use crate::vo::heading::{ManhattanHeading, WallDirection};
 use crate::vo::odometry::Odometry;
 use anyhow::Result;
 use rayon::prelude::*;
@@ -22,9 +23,30 @@ pub struct DeadReckonedGoal {
     /// The goal in the start frame, set from the static pointgoal at the first step.
     goal: Option<(f32, f32)>,
     pose: Pose2,
+    heading: ManhattanHeading,
 }
 
 impl DeadReckonedGoal {
+    /// Dead reckoning whose yaw `heading` pins to the walls (a default one does nothing
+    /// without wall measurements).
+    pub fn new(heading: ManhattanHeading) -> Self {
+        Self {
+            heading,
+            ..Default::default()
+        }
+    }
+
+    /// The first frame's walls (the heading's reference).
+    pub fn pin_start(&mut self, wall: Option<WallDirection>) {
+        self.heading.start(wall);
+    }
+
+    /// The next step's yaw change pinned to its frame's walls, from the estimator's
+    /// `predicted_dyaw` (None: the walls give nothing).
+    pub fn pin_step(&mut self, predicted_dyaw: f32, wall: Option<WallDirection>) -> Option<f32> {
+        self.heading.step_yaw(self.pose.yaw, predicted_dyaw, wall)
+    }
+
     /// The pointgoal relative to the estimated pose: `start_pointgoal` is read once, at the first
     /// call of the episode; `motion` is the step's estimated motion (None at the first step).
     pub fn step(&mut self, start_pointgoal: [f32; 2], motion: Option<Motion>) -> [f32; 2] {
@@ -77,7 +99,10 @@ impl VoGoalSensor {
         if self.slots.len() <= slot {
             self.slots.resize_with(slot + 1, Slot::default);
         }
-        self.slots[slot] = Slot::default();
+        self.slots[slot] = Slot {
+            goal: DeadReckonedGoal::new(self.odometry.episode_heading()),
+            prev_cues: None,
+        };
     }
 
     /// The dead-reckoned pointgoal of every slot: `frames[i]` is slot i's VO-camera frame (RGB,
@@ -94,24 +119,35 @@ impl VoGoalSensor {
             self.slots.resize_with(n, Slot::default);
         }
         let odo = &self.odometry;
-        let mut cues: Vec<Option<Vec<f32>>> = frames
+        let (mut cues, walls): (Vec<Option<Vec<f32>>>, Vec<Option<WallDirection>>) = frames
             .par_iter()
             .zip(active)
-            .map(|((rgb, depth), &on)| on.then(|| odo.cues(rgb, depth)))
-            .collect();
+            .map(|((rgb, depth), &on)| match on {
+                true => (Some(odo.cues(rgb, depth)), odo.wall(depth)),
+                false => (None, None),
+            })
+            .unzip();
         let with_prev: Vec<usize> = (0..n)
             .filter(|&i| active[i] && self.slots[i].prev_cues.is_some())
             .collect();
+        // The earlier frames' cues, taken out of the slots (replaced by this frame's below).
+        let prevs: Vec<Vec<f32>> = with_prev
+            .iter()
+            .map(|&i| self.slots[i].prev_cues.take().expect("filtered"))
+            .collect();
         let pairs: Vec<(&[f32], &[f32])> = with_prev
             .iter()
-            .map(|&i| {
-                (
-                    self.slots[i].prev_cues.as_deref().expect("filtered"),
-                    cues[i].as_deref().expect("active"),
-                )
-            })
+            .zip(&prevs)
+            .map(|(&i, prev)| (&prev[..], cues[i].as_deref().expect("active")))
             .collect();
-        let motions = odo.estimate(&pairs)?;
+        // The network's yaw picks the walls' branch; where the walls pin the step's yaw, the
+        // refinement solves the translation alone.
+        let net = odo.network(&pairs)?;
+        let mut yaws = Vec::with_capacity(pairs.len());
+        for (&i, n) in with_prev.iter().zip(&net) {
+            yaws.push(self.slots[i].goal.pin_step(n.dyaw, walls[i]));
+        }
+        let motions = odo.refine(&pairs, &net, &yaws);
         let mut motion_of = vec![None; n];
         for (&i, m) in with_prev.iter().zip(motions) {
             motion_of[i] = Some(m);
@@ -122,6 +158,9 @@ impl VoGoalSensor {
                 continue;
             }
             let s = &mut self.slots[i];
+            if motion_of[i].is_none() {
+                s.goal.pin_start(walls[i]);
+            }
             out[i] = s.goal.step(start_goals[i], motion_of[i]);
             s.prev_cues = cues[i].take();
         }
@@ -192,5 +231,68 @@ mod tests {
             motion = Some(prev.relative(&now));
             prev = now;
         }
+    }
+
+    /// The shipped VO with the walls' heading, on rendered frames of one val episode: the
+    /// dead-reckoned goal stays near the true relative goal, nearer at the end than with the
+    /// VO's own yaw. The true pose drives nothing here: it is read only to check.
+    #[test]
+    fn the_walls_keep_the_shipped_vos_goal_on_the_true_goal() {
+        use crate::vo::heading::HeadingConfig;
+        let root = std::path::Path::new(env!("CARGO_MANIFEST_DIR"));
+        let weights = root.join("assets/vo/cpu/model.safetensors");
+        let eps = split_episodes(Split::Val, 2, 5, Some(1)).unwrap();
+        let set = EpisodeSet::new(eps, false, "val").unwrap();
+        let ep = &set.episodes[0];
+        // The final error (m) of the dead-reckoned goal after a fixed drive of 48 steps.
+        let run = |heading: Option<HeadingConfig>| -> f32 {
+            let odo = Odometry::load(&weights, 2).unwrap().with_heading(heading);
+            let cam = odo.camera();
+            let cfg = EnvConfig {
+                camera: CameraSpec::new(8, 8),
+                ..EnvConfig::default()
+            };
+            let mut env = NavEnv::new(set.scenes[&ep.scene_id].clone(), cfg, ep, 3).unwrap();
+            let start = env.proprio().pointgoal;
+            let mut sensor = VoGoalSensor::new(odo);
+            sensor.reset(0);
+            let actions = [
+                Action::MoveForward,
+                Action::MoveForward,
+                Action::TurnLeft,
+                Action::MoveForward,
+                Action::TurnRight,
+                Action::TurnRight,
+                Action::MoveForward,
+                Action::TurnLeft,
+            ];
+            let mut err = 0.0;
+            for k in 0..48 {
+                let frame = env
+                    .assets()
+                    .renderer
+                    .render(&cam, &cam.pose_of(&env.true_state()));
+                let got = sensor
+                    .goals(&[(&frame.rgb, &frame.depth_m)], &[start], &[true])
+                    .unwrap()[0];
+                // Privileged in this test only: the truth the estimate is checked against.
+                let (e, t) = (
+                    goal_point(got),
+                    goal_point(env.oracle_pointgoal_with_gps_compass()),
+                );
+                err = (e.0 - t.0).hypot(e.1 - t.1);
+                if env.step(actions[k % actions.len()]).done() {
+                    break;
+                }
+            }
+            err
+        };
+        let (walls, own) = (run(Some(HeadingConfig::default())), run(None));
+        // (Two refinement iterations here, for speed: 0.19 m against 0.81 m when written.)
+        assert!(walls < 0.36, "with the walls: {walls} m (own yaw {own} m)");
+        assert!(
+            2.0 * walls < own,
+            "with the walls: {walls} m, own yaw {own} m"
+        );
     }
 }

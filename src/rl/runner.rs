@@ -24,7 +24,6 @@ use crate::policy::obs::{choose, StepTensors};
 use crate::policy::vo_goal::VoGoalSensor;
 use crate::policy::{PolicyNet, RecurrentState};
 use crate::progress::Progress;
-use crate::vo::odometry::Odometry;
 use crate::vo::optim::{Optimizer, OptimizerKind};
 use anyhow::{bail, Context, Result};
 use candle_core::{DType, Device, Tensor};
@@ -228,13 +227,17 @@ pub fn train_with(cfg: &TrainPolicyConfig, out: &Path, comm: &dyn Comm) -> Resul
     // Environments restart with fresh episodes on resume, drawn from a seed of the update.
     let vo = match (&cfg.train.goal_sensor, &cfg.train.vo) {
         (GoalSensor::Vo, Some(v)) => {
-            let weights = crate::paths::existing(&v.weights, "train.vo weights")?;
             eprintln!(
-                "train-policy: GPS-free goal from the VO {} ({} refinement iterations)",
-                weights.display(),
-                v.refine
+                "train-policy: GPS-free goal from the VO {} ({} refinement iterations{})",
+                v.weights.display(),
+                v.refine,
+                if v.walls {
+                    ", heading pinned to the walls"
+                } else {
+                    ""
+                }
             );
-            Some(VoGoalSensor::new(Odometry::load(&weights, v.refine)?))
+            Some(VoGoalSensor::new(v.odometry()?))
         }
         _ => None,
     };

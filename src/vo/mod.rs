@@ -7,6 +7,7 @@ pub mod cues;
 pub mod data;
 pub mod eval;
 pub mod geometry;
+pub mod heading;
 pub mod loss;
 pub mod metrics;
 pub mod model;

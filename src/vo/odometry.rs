@@ -5,8 +5,9 @@
 use super::cues::frame_cues;
 use super::data::cue_pair_input;
 use super::eval::{refine_config, REFINE_LEVELS};
+use super::heading::{wall_direction, HeadingConfig, ManhattanHeading, WallDirection};
 use super::model::Weights;
-use super::refine::pyramid::{action_space_starts, refine_pose_multistart};
+use super::refine::pyramid::{action_space_starts, refine_pose_multistart, refine_pose_pyramid};
 use super::refine::RefineConfig;
 use crate::se2::Motion;
 use anyhow::Result;
@@ -15,12 +16,24 @@ use rayon::prelude::*;
 use sim::render::CameraSpec;
 use std::path::Path;
 
+/// Pyramid levels of the translation-only refinement (64 and 32 px at 64x64). With the yaw
+/// held, the network's translation is inside the basin: on the first 142 val episodes
+/// (`eval-vo --episodes val --limit 142`), two levels from the network's estimate alone end
+/// within 0.36 m on 99.3% (mean 0.073 m), three levels with the standing and forward starts
+/// on 98.6% (0.072 m) at 0.7x the speed, one level on 95.8% (0.139 m).
+pub const PINNED_LEVELS: usize = 2;
+
+/// Convergence tolerance of the translation-only refinement (metres): far below its error.
+pub const PINNED_TOLERANCE: f32 = 1e-4;
+
 /// Frozen stage-I weights and the refinement run on each estimate.
 pub struct Odometry {
     pub weights: Weights,
     /// None: the network alone.
     refine: Option<RefineConfig>,
     starts: Vec<[f32; 3]>,
+    /// The walls' heading prior (None: the VO's yaw alone).
+    heading: Option<HeadingConfig>,
 }
 
 impl Odometry {
@@ -35,7 +48,27 @@ impl Odometry {
             weights,
             refine,
             starts: action_space_starts(env.forward_step_m, env.turn_step_rad),
+            heading: None,
         })
+    }
+
+    /// Pins the integrated yaw to the walls (`vo::heading`) when `heading` is Some.
+    pub fn with_heading(mut self, heading: Option<HeadingConfig>) -> Self {
+        self.heading = heading;
+        self
+    }
+
+    /// A new episode's heading state (a no-op one without the walls' prior).
+    pub fn episode_heading(&self) -> ManhattanHeading {
+        ManhattanHeading::new(self.heading.unwrap_or_default())
+    }
+
+    /// The walls' direction in a frame of [`camera`](Self::camera)'s size (None without the
+    /// walls' prior, or when the frame shows too little wall).
+    pub fn wall(&self, depth_m: &[f32]) -> Option<WallDirection> {
+        let cfg = self.heading.as_ref()?;
+        let cam = self.camera();
+        wall_direction(depth_m, cam.width, cam.height, cam.intrinsics(), cfg)
     }
 
     /// The camera the weights were trained for (resolution and field of view).
@@ -66,6 +99,12 @@ impl Odometry {
     /// The motion of each pair (earlier frame's cues, later frame's cues): the later pose in
     /// the earlier one's frame.
     pub fn estimate(&self, pairs: &[(&[f32], &[f32])]) -> Result<Vec<Motion>> {
+        let net = self.network(pairs)?;
+        Ok(self.refine(pairs, &net, &vec![None; pairs.len()]))
+    }
+
+    /// The network's estimate of each pair (no refinement).
+    pub fn network(&self, pairs: &[(&[f32], &[f32])]) -> Result<Vec<Motion>> {
         if pairs.is_empty() {
             return Ok(vec![]);
         }
@@ -82,33 +121,74 @@ impl Odometry {
             &Device::Cpu,
         )?;
         let rows = net.forward(&x)?.decoded(&net.cfg.bins, net.cfg.decode)?;
-        let rows: Vec<[f32; 3]> = match &self.refine {
-            None => rows,
-            Some(cfg) => pairs
-                .par_iter()
-                .zip(&rows)
-                .map(|((a, b), r)| {
-                    refine_pose_multistart(
+        Ok(rows.iter().map(|r| motion_of(*r)).collect())
+    }
+
+    /// The refinement of each pair's network estimate `net[i]` (returned as is without one).
+    /// Where `yaw[i]` is Some, the step's yaw is held there (known from the walls) and only
+    /// the translation is refined: from the network's estimate alone, over two pyramid levels,
+    /// until a step moves it by less than 0.1 mm (see [`PINNED_LEVELS`]).
+    pub fn refine(
+        &self,
+        pairs: &[(&[f32], &[f32])],
+        net: &[Motion],
+        yaw: &[Option<f32>],
+    ) -> Vec<Motion> {
+        assert!(net.len() == pairs.len() && yaw.len() == pairs.len());
+        let m = &self.weights.meta;
+        let Some(cfg) = &self.refine else {
+            return net
+                .iter()
+                .zip(yaw)
+                .map(|(n, y)| Motion {
+                    dyaw: y.unwrap_or(n.dyaw),
+                    ..*n
+                })
+                .collect();
+        };
+        let held = RefineConfig {
+            free_yaw: false,
+            tolerance: PINNED_TOLERANCE,
+            ..cfg.clone()
+        };
+        pairs
+            .par_iter()
+            .zip(net)
+            .zip(yaw)
+            .map(|(((a, b), n), y)| {
+                let r = match y {
+                    None => refine_pose_multistart(
                         a,
                         b,
                         m.width,
                         m.height,
                         m.hfov_deg,
-                        *r,
+                        [n.dx, n.dz, n.dyaw],
                         &self.starts,
                         cfg,
                         REFINE_LEVELS,
-                    )
-                })
-                .collect(),
-        };
-        Ok(rows
-            .iter()
-            .map(|r| Motion {
-                dx: r[0],
-                dz: r[1],
-                dyaw: r[2],
+                    ),
+                    Some(dyaw) => refine_pose_pyramid(
+                        a,
+                        b,
+                        m.width,
+                        m.height,
+                        m.hfov_deg,
+                        [n.dx, n.dz, *dyaw],
+                        &held,
+                        PINNED_LEVELS,
+                    ),
+                };
+                motion_of(r)
             })
-            .collect())
+            .collect()
+    }
+}
+
+fn motion_of(r: [f32; 3]) -> Motion {
+    Motion {
+        dx: r[0],
+        dz: r[1],
+        dyaw: r[2],
     }
 }

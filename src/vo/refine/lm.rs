@@ -2,7 +2,7 @@
 //! Jacobians with Huber weights, and a step kept only when it lowers the robust cost on the
 //! pixels valid at both poses.
 
-use super::residual::{Pair, R};
+use super::residual::{Pair, Warp, R};
 use super::solve::solve3;
 use super::RefineConfig;
 use crate::vo::cues::CUE_CHANNELS;
@@ -23,21 +23,21 @@ pub fn refine_pose(
     let pair = Pair { a, b, w, h, intr };
     let init = cfg.clamp(init);
     let mut m = init;
-    if pair.valid_set(m, cfg).iter().filter(|&&v| v).count() < 32 {
-        return init;
-    }
     let mut lambda = 1e-3f64;
     let mut cost_m = vec![f64::NAN; w * h];
-    for _ in 0..cfg.iters {
+    for iter in 0..cfg.iters {
         // Normal equations from the residuals' analytic Jacobians.
         let mut jtj = [[0f64; 3]; 3];
         let mut jtr = [0f64; 3];
         // Each pixel's robust cost at m (NaN where invalid), for judging the candidate steps.
         cost_m.fill(f64::NAN);
+        let warp = Warp::new(m);
+        let mut valid = 0usize;
         for (k, cost) in cost_m.iter_mut().enumerate() {
-            let Some((r0, jac)) = pair.residual_jacobian(k, m, cfg) else {
+            let Some((r0, jac)) = pair.residual_jacobian(k, &warp, cfg) else {
                 continue;
             };
+            valid += 1;
             *cost = r0.iter().map(|&v| Pair::huber_cost(v, cfg)).sum();
             for c in 0..R {
                 let wgt = pair.huber_w(r0[c], cfg) as f64;
@@ -49,7 +49,20 @@ pub fn refine_pose(
                 }
             }
         }
+        // Too few pixels land validly at the start: nothing to align.
+        if iter == 0 && valid < 32 {
+            return init;
+        }
+        if !cfg.free_yaw {
+            // The yaw held: its row and column of the normal equations become the identity.
+            jtj[2] = [0.0, 0.0, 1.0];
+            for row in jtj.iter_mut().take(2) {
+                row[2] = 0.0;
+            }
+            jtr[2] = 0.0;
+        }
         let mut improved = false;
+        let mut converged = false;
         for _ in 0..5 {
             let mut a = jtj;
             for (p, row) in a.iter_mut().enumerate() {
@@ -68,6 +81,7 @@ pub fn refine_pose(
             }
             let (now, then, shared) = pair.compare_from(&cost_m, cand, cfg);
             if shared >= 32 && then < now {
+                converged = (0..3).all(|p| (cand[p] - m[p]).abs() < cfg.tolerance);
                 m = cand;
                 lambda = (lambda * 0.3).max(1e-7);
                 improved = true;
@@ -75,7 +89,7 @@ pub fn refine_pose(
             }
             lambda *= 10.0;
         }
-        if !improved {
+        if !improved || converged {
             break;
         }
     }

@@ -31,6 +31,12 @@ pub struct RefineConfig {
     /// The motion range (lo, hi) of (dx, dz, dyaw) a step is kept inside: the range of the
     /// network's LM bins, i.e. what one action can do. None: unbounded.
     pub bounds: Option<[[f32; 2]; 3]>,
+    /// Whether the yaw is refined; false keeps the start's yaw and solves the translation
+    /// alone (the yaw known from elsewhere: the walls' heading, `vo::heading`).
+    pub free_yaw: bool,
+    /// An iteration whose accepted step moves every parameter by less than this (metres,
+    /// radians) ends the level's iterations: the pose has converged. 0: always `iters`.
+    pub tolerance: f32,
 }
 
 impl Default for RefineConfig {
@@ -42,6 +48,8 @@ impl Default for RefineConfig {
             huber: 0.002,
             min_depth_m: 0.1,
             bounds: None,
+            free_yaw: true,
+            tolerance: 0.0,
         }
     }
 }

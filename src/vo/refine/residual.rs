@@ -54,8 +54,25 @@ fn sample_grad(plane: &[f32], w: usize, h: usize, u: f32, v: f32) -> (f32, f32, 
     (val, du, dv)
 }
 
+/// A planar pose (dx, dz, dyaw) with its yaw's cosine and sine, computed once per pose rather
+/// than once per pixel.
+#[derive(Clone, Copy, Debug)]
+pub(super) struct Warp {
+    m: [f32; 3],
+    cos: f32,
+    sin: f32,
+}
+
+impl Warp {
+    pub(super) fn new(m: [f32; 3]) -> Self {
+        let (sin, cos) = m[2].sin_cos();
+        Self { m, cos, sin }
+    }
+}
+
 impl Pair<'_> {
-    fn land(&self, k: usize, m: [f32; 3], cfg: &RefineConfig) -> Option<Landing> {
+    fn land(&self, k: usize, warp: &Warp, cfg: &RefineConfig) -> Option<Landing> {
+        let m = warp.m;
         let (w, h) = (self.w, self.h);
         let d = self.a[3 * w * h + k];
         if d < cfg.min_depth_m {
@@ -65,7 +82,7 @@ impl Pair<'_> {
         let x = (i - self.intr.cx) / self.intr.fx * d;
         let y = -(j - self.intr.cy) / self.intr.fy * d;
         let (qx, qz) = (x - m[0], -d - m[1]);
-        let (cos, sin) = (m[2].cos(), m[2].sin());
+        let (cos, sin) = (warp.cos, warp.sin);
         let xs = cos * qx - sin * qz;
         let zs = sin * qx + cos * qz;
         let ds = -zs;
@@ -89,7 +106,7 @@ impl Pair<'_> {
     }
 
     /// Residuals of pixel `k` of `a` at pose `m` (b's pose in a's frame), or None when invalid.
-    pub(super) fn residual(&self, k: usize, m: [f32; 3], cfg: &RefineConfig) -> Option<[f32; R]> {
+    pub(super) fn residual(&self, k: usize, m: &Warp, cfg: &RefineConfig) -> Option<[f32; R]> {
         let (w, h) = (self.w, self.h);
         let n = w * h;
         let l = self.land(k, m, cfg)?;
@@ -114,7 +131,7 @@ impl Pair<'_> {
     pub(super) fn residual_jacobian(
         &self,
         k: usize,
-        m: [f32; 3],
+        m: &Warp,
         cfg: &RefineConfig,
     ) -> Option<([f32; R], [[f32; 3]; R])> {
         let (w, h) = (self.w, self.h);
@@ -171,13 +188,6 @@ impl Pair<'_> {
         }) as f64
     }
 
-    /// Which pixels are valid at pose `m`.
-    pub(super) fn valid_set(&self, m: [f32; 3], cfg: &RefineConfig) -> Vec<bool> {
-        (0..self.w * self.h)
-            .map(|k| self.residual(k, m, cfg).is_some())
-            .collect()
-    }
-
     /// As [`Self::compare`], with the costs at `m` given per pixel (NaN where invalid).
     pub(super) fn compare_from(
         &self,
@@ -185,12 +195,13 @@ impl Pair<'_> {
         cand: [f32; 3],
         cfg: &RefineConfig,
     ) -> (f64, f64, usize) {
+        let cand = Warp::new(cand);
         let (mut a, mut b, mut n) = (0f64, 0f64, 0usize);
         for (k, &c0) in cost_m.iter().enumerate() {
             if c0.is_nan() {
                 continue;
             }
-            if let Some(r1) = self.residual(k, cand, cfg) {
+            if let Some(r1) = self.residual(k, &cand, cfg) {
                 a += c0;
                 b += r1.iter().map(|&v| Self::huber_cost(v, cfg)).sum::<f64>();
                 n += 1;
@@ -208,9 +219,11 @@ impl Pair<'_> {
         cand: [f32; 3],
         cfg: &RefineConfig,
     ) -> (f64, f64, usize) {
+        let (m, cand) = (Warp::new(m), Warp::new(cand));
         let (mut a, mut b, mut n) = (0f64, 0f64, 0usize);
         for k in 0..self.w * self.h {
-            if let (Some(r0), Some(r1)) = (self.residual(k, m, cfg), self.residual(k, cand, cfg)) {
+            if let (Some(r0), Some(r1)) = (self.residual(k, &m, cfg), self.residual(k, &cand, cfg))
+            {
                 a += r0.iter().map(|&v| Self::huber_cost(v, cfg)).sum::<f64>();
                 b += r1.iter().map(|&v| Self::huber_cost(v, cfg)).sum::<f64>();
                 n += 1;
@@ -272,11 +285,11 @@ mod tests {
         let eps = 1e-3f32;
         let (mut checked, mut worst) = (0usize, 0f32);
         for k in 0..w * h {
-            let Some((r0, jac)) = pair.residual_jacobian(k, m, &cfg) else {
+            let Some((r0, jac)) = pair.residual_jacobian(k, &Warp::new(m), &cfg) else {
                 continue;
             };
-            assert_eq!(Some(r0), pair.residual(k, m, &cfg), "pixel {k}");
-            let l0 = pair.land(k, m, &cfg).unwrap();
+            assert_eq!(Some(r0), pair.residual(k, &Warp::new(m), &cfg), "pixel {k}");
+            let l0 = pair.land(k, &Warp::new(m), &cfg).unwrap();
             let cell = |l: &Landing| (l.u.floor(), l.v.floor());
             let mut same_cell = true;
             let mut fd = [[0f32; 3]; R];
@@ -285,10 +298,10 @@ mod tests {
                 mp[p] += eps;
                 mm[p] -= eps;
                 match (
-                    pair.land(k, mp, &cfg),
-                    pair.land(k, mm, &cfg),
-                    pair.residual(k, mp, &cfg),
-                    pair.residual(k, mm, &cfg),
+                    pair.land(k, &Warp::new(mp), &cfg),
+                    pair.land(k, &Warp::new(mm), &cfg),
+                    pair.residual(k, &Warp::new(mp), &cfg),
+                    pair.residual(k, &Warp::new(mm), &cfg),
                 ) {
                     (Some(lp), Some(lm), Some(rp), Some(rm)) => {
                         same_cell &= cell(&lp) == cell(&l0) && cell(&lm) == cell(&l0);

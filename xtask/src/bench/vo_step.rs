@@ -1,5 +1,6 @@
-//! `cargo xtask bench vo-step`: the VO step an agent runs (CP-Net on its last two frames, then
-//! the label-free refinement), batched over environments, on rendered frames of a val
+//! `cargo xtask bench vo-step`: the VO step an agent runs (CP-Net on its last two frames, the
+//! walls' heading of the newest frame, then the label-free refinement: of the translation alone
+//! where the walls pin the yaw), batched over environments, on rendered frames of a val
 //! apartment. Prints `vo-step res=WxH envs=N: <x> steps/s` (one step = one environment's
 //! motion estimate), with the network's and the refinement's shares.
 
@@ -12,6 +13,8 @@ use sim::task::episode::{sample_episodes, EpisodeRules};
 use std::path::PathBuf;
 use std::sync::Arc;
 use std::time::Instant;
+use uvonav::cli::HeadingArg;
+use uvonav::vo::heading::WallDirection;
 use uvonav::vo::odometry::Odometry;
 
 /// `cargo xtask bench vo-step`'s flags.
@@ -26,16 +29,23 @@ pub struct Args {
     /// Refinement iterations per step (0: the network alone).
     #[arg(long, default_value_t = 10)]
     refine: usize,
+    /// `walls`: each step's yaw pinned to the walls (`vo::heading`) and the translation refined
+    /// alone, as the agent's VO goal does by default; `vo`: the VO's own 3-parameter
+    /// refinement (multi-start, three levels).
+    #[arg(long, value_enum, default_value = "walls")]
+    heading: HeadingArg,
     /// Seconds of timed steps (at least 3 batches).
     #[arg(long, default_value_t = 10.0)]
     seconds: f64,
 }
 
 pub fn run(a: &Args) -> Result<()> {
+    let heading = a.heading.config();
     let vo = Odometry::load(
         &uvonav::paths::existing(&a.weights, "VO weights")?,
         a.refine,
-    )?;
+    )?
+    .with_heading(heading);
     let alone = Odometry::load(&uvonav::paths::existing(&a.weights, "VO weights")?, 0)?;
     let cam = vo.camera();
     let assets = Arc::new(SceneAssets::new(
@@ -76,7 +86,13 @@ pub fn run(a: &Args) -> Result<()> {
             })
             .collect()
     };
+    let walls = |b: &BatchEnv| -> Vec<Option<WallDirection>> {
+        (0..a.envs)
+            .map(|i| vo.wall(&b.depth_m[i * px..(i + 1) * px]))
+            .collect()
+    };
     let before = cues(&batch);
+    let walls_before = walls(&batch);
     batch.step(&vec![Action::MoveForward; a.envs]);
     let after = cues(&batch);
     let pairs: Vec<(&[f32], &[f32])> = before
@@ -84,15 +100,41 @@ pub fn run(a: &Args) -> Result<()> {
         .zip(&after)
         .map(|(x, y)| (x.as_slice(), y.as_slice()))
         .collect();
-    // One step: the newest frame's cues, then the motion estimates of the whole batch.
+    // One step: the newest frame's cues (and walls), then the motion estimates of the whole
+    // batch (with the walls: the network, each step's yaw pinned, the translation refined).
+    let estimate = |o: &Odometry| -> Result<()> {
+        if heading.is_none() {
+            o.estimate(&pairs)?;
+            return Ok(());
+        }
+        let walls_after: Vec<_> = {
+            use rayon::prelude::*;
+            (0..a.envs)
+                .into_par_iter()
+                .map(|i| o.wall(&batch.depth_m[i * px..(i + 1) * px]))
+                .collect()
+        };
+        let net = o.network(&pairs)?;
+        let yaws: Vec<Option<f32>> = net
+            .iter()
+            .enumerate()
+            .map(|(i, n)| {
+                let mut h = o.episode_heading();
+                h.start(walls_before[i]);
+                h.step_yaw(0.0, n.dyaw, walls_after[i])
+            })
+            .collect();
+        std::hint::black_box(o.refine(&pairs, &net, &yaws));
+        Ok(())
+    };
     let time = |o: &Odometry, with_cues: bool| -> Result<f64> {
-        o.estimate(&pairs)?; // warm-up
+        estimate(o)?; // warm-up
         let (start, mut n) = (Instant::now(), 0usize);
         while n < 3 || start.elapsed().as_secs_f64() < a.seconds {
             if with_cues {
                 std::hint::black_box(cues(&batch));
             }
-            o.estimate(&pairs)?;
+            estimate(o)?;
             n += 1;
         }
         Ok((n * a.envs) as f64 / start.elapsed().as_secs_f64())
@@ -107,6 +149,10 @@ pub fn run(a: &Args) -> Result<()> {
         "vo-step res={}x{} envs={}: {step:.1} steps/s",
         cam.width, cam.height, a.envs
     );
+    if heading.is_some() {
+        let pinned = walls_before.iter().filter(|w| w.is_some()).count();
+        println!("  heading pinned to the walls ({pinned} of {} frames measured them): the translation refined alone", a.envs);
+    }
     println!(
         "  without the cues: network alone {net:.1} steps/s, network + {} refinement iterations {full:.1} steps/s; cues {:.2} ms per frame",
         a.refine,

@@ -1,0 +1,323 @@
+//! A drift-free heading from the scene's walls: the Manhattan-world prior of indoor scenes.
+//!
+//! Most rooms are built from walls at right angles. The normals of a depth image's vertical
+//! surfaces then point along two horizontal directions 90 degrees apart, so one depth frame
+//! tells the camera's yaw relative to the walls, modulo 90 degrees. Frame-to-frame VO
+//! accumulates its yaw errors step by step (the heading error is what caps GPS-free success:
+//! `docs/results/vo.md`); the wall direction does not accumulate: the yaw since the start is
+//! pinned to the start frame's wall direction, and the VO's own integrated yaw only picks the
+//! right one of the four 90-degree branches. This is the decoupling of rotation from
+//! translation of structured-scene RGB-D odometry (Kim, Coltin and Kim, "Low-drift visual
+//! odometry in structured environments by decoupling rotational and translational motion",
+//! ICRA 2018; the Manhattan world of Coughlan and Yuille, ICCV 1999), here with the
+//! vertical known (the camera is level on a wheeled robot).
+//!
+//! Nothing here reads a pose: the inputs are depth images and the VO's own estimates. Scenes
+//! whose walls are not at right angles fail the measurement's checks (too little support on
+//! one direction pair) or the gate against the VO's prediction, and the VO's yaw is kept.
+
+use crate::se2::wrap_angle;
+use sim::render::Intrinsics;
+use std::f32::consts::{FRAC_PI_2, FRAC_PI_4, PI};
+
+/// The walls' direction seen in one depth frame.
+#[derive(Clone, Copy, Debug, PartialEq)]
+pub struct WallDirection {
+    /// The camera-frame yaw of the walls' normals, modulo 90 degrees, in [-pi/4, pi/4) (yaw
+    /// counter-clockwise seen from above, 0 = the camera's forward axis, as `se2::Pose2`). A
+    /// camera at start-relative yaw `psi` sees walls of start-frame direction `alpha` at
+    /// `alpha - psi`.
+    pub angle: f32,
+    /// The share of the image's pixels whose normal agrees with `angle` (within the inlier
+    /// band).
+    pub support: f32,
+}
+
+/// How the wall direction is measured and used.
+#[derive(Clone, Copy, Debug, PartialEq)]
+pub struct HeadingConfig {
+    /// Depth readings below this (m) are invalid.
+    pub min_depth_m: f32,
+    /// A pixel is on a vertical surface when its normal's vertical component is below this
+    /// (a fraction of the unit normal).
+    pub max_vertical: f32,
+    /// Half-width of the inlier band around the histogram's peak, radians of wall yaw.
+    pub inlier_rad: f32,
+    /// The least share of pixels that must agree for a measurement.
+    pub min_support: f32,
+    /// A measurement further than this (radians) from the VO's predicted yaw is ignored.
+    pub gate_rad: f32,
+}
+
+impl Default for HeadingConfig {
+    fn default() -> Self {
+        Self {
+            min_depth_m: 0.1,
+            max_vertical: 0.2,
+            inlier_rad: 2f32.to_radians(),
+            min_support: 0.05,
+            gate_rad: 0.5,
+        }
+    }
+}
+
+/// `a` wrapped to [-pi/4, pi/4): the 90-degree ambiguity of a wall direction.
+pub fn wrap_quarter(a: f32) -> f32 {
+    (a + FRAC_PI_4).rem_euclid(FRAC_PI_2) - FRAC_PI_4
+}
+
+/// Histogram bins over the fourfold angle (each bin is 1 degree of wall yaw).
+const BINS: usize = 90;
+
+/// The walls' direction in a z-depth image (metres, row-major, `width x height`, pinhole
+/// `intr`), or None when too few pixels agree on one.
+pub fn wall_direction(
+    depth_m: &[f32],
+    width: usize,
+    height: usize,
+    intr: Intrinsics,
+    cfg: &HeadingConfig,
+) -> Option<WallDirection> {
+    assert_eq!(depth_m.len(), width * height, "depth image size");
+    if width < 3 || height < 3 {
+        return None;
+    }
+    let valid = |d: f32| d.is_finite() && d >= cfg.min_depth_m;
+    let point = |i: usize, j: usize| {
+        let d = depth_m[j * width + i];
+        intr.ray(i as f32 + 0.5, j as f32 + 0.5) * d
+    };
+    // Fourfold angles of the vertical surfaces' normals (the fourfold angle makes the four
+    // directions of a right-angled pair of walls one).
+    let mut votes: Vec<f32> = Vec::with_capacity(width * height / 2);
+    for j in 1..height - 1 {
+        for i in 1..width - 1 {
+            let ds = [
+                depth_m[j * width + i],
+                depth_m[j * width + i - 1],
+                depth_m[j * width + i + 1],
+                depth_m[(j - 1) * width + i],
+                depth_m[(j + 1) * width + i],
+            ];
+            if !ds.iter().all(|&d| valid(d)) {
+                continue;
+            }
+            // Silhouettes: a neighbour far off the centre's depth is another surface.
+            if ds[1..].iter().any(|&d| (d - ds[0]).abs() > 0.1 * ds[0]) {
+                continue;
+            }
+            let du = point(i + 1, j) - point(i - 1, j);
+            let dv = point(i, j + 1) - point(i, j - 1);
+            let n = du.cross(dv);
+            let len = n.length();
+            if len <= 0.0 || (n.y / len).abs() > cfg.max_vertical {
+                continue;
+            }
+            // The normal's yaw in the Pose2 convention: 0 along forward (-z), positive left.
+            let theta = (-n.x).atan2(-n.z);
+            votes.push(wrap_angle(4.0 * theta));
+        }
+    }
+    if votes.is_empty() {
+        return None;
+    }
+    let bin_of = |phi: f32| (((phi + PI) / (2.0 * PI) * BINS as f32) as usize).min(BINS - 1);
+    let mut hist = [0u32; BINS];
+    for &phi in &votes {
+        hist[bin_of(phi)] += 1;
+    }
+    // The peak of the circularly smoothed histogram.
+    let smoothed = |b: usize| hist[(b + BINS - 1) % BINS] + 2 * hist[b] + hist[(b + 1) % BINS];
+    let peak = (0..BINS).max_by_key(|&b| smoothed(b)).expect("bins");
+    let centre = -PI + (peak as f32 + 0.5) * 2.0 * PI / BINS as f32;
+    // The circular mean of the inliers around the peak.
+    let band = 4.0 * cfg.inlier_rad;
+    let (mut s, mut c, mut n) = (0f64, 0f64, 0usize);
+    for &phi in &votes {
+        let d = wrap_angle(phi - centre);
+        if d.abs() <= band {
+            s += (d as f64).sin();
+            c += (d as f64).cos();
+            n += 1;
+        }
+    }
+    let support = n as f32 / (width * height) as f32;
+    if n == 0 || support < cfg.min_support {
+        return None;
+    }
+    let phi = wrap_angle(centre + s.atan2(c) as f32);
+    Some(WallDirection {
+        angle: wrap_quarter(phi / 4.0),
+        support,
+    })
+}
+
+/// One episode's heading: the VO's integrated yaw, pinned to the start frame's walls whenever
+/// a frame measures them.
+#[derive(Clone, Copy, Debug, Default, PartialEq)]
+pub struct ManhattanHeading {
+    cfg: HeadingConfig,
+    /// The walls' start-frame direction, modulo 90 degrees (set by the first measurement).
+    reference: Option<f32>,
+    /// Measurements used so far.
+    pub used: usize,
+}
+
+impl ManhattanHeading {
+    pub fn new(cfg: HeadingConfig) -> Self {
+        Self {
+            cfg,
+            ..Default::default()
+        }
+    }
+
+    /// The episode's first frame (start-relative yaw 0): its walls, if measured, become the
+    /// reference.
+    pub fn start(&mut self, wall: Option<WallDirection>) {
+        self.correct(0.0, wall);
+    }
+
+    /// A step's yaw change pinned to the walls: `prev_yaw` is the earlier frame's (pinned)
+    /// start-relative yaw, `predicted_dyaw` the estimator's yaw change, `wall` the later
+    /// frame's walls. None when the walls give nothing (the estimator's yaw stands).
+    pub fn step_yaw(
+        &mut self,
+        prev_yaw: f32,
+        predicted_dyaw: f32,
+        wall: Option<WallDirection>,
+    ) -> Option<f32> {
+        let pinned = self.correct(prev_yaw + predicted_dyaw, wall)?;
+        Some(wrap_angle(pinned - prev_yaw))
+    }
+
+    /// The pinned yaw of a frame whose dead-reckoned (start-relative) yaw is `yaw` and whose
+    /// walls were measured as `wall`; None when there is no measurement, it is the first
+    /// (the reference is set), or it is further than the gate from `yaw`.
+    pub fn correct(&mut self, yaw: f32, wall: Option<WallDirection>) -> Option<f32> {
+        let cfg = &self.cfg;
+        let w = wall?;
+        let Some(r) = self.reference else {
+            self.reference = Some(wrap_quarter(yaw + w.angle));
+            return None;
+        };
+        let d = wrap_quarter(r - w.angle - yaw);
+        if d.abs() > cfg.gate_rad {
+            return None;
+        }
+        self.used += 1;
+        Some(wrap_angle(yaw + d))
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use glam::Vec3;
+
+    /// The z-depth image of a camera at yaw `psi` (start frame) standing at (x, z) inside the
+    /// axis-aligned box [-3, 2] x [-4, 1.5] (walls only: the floor and ceiling are beyond the
+    /// image's vertical field of view at this size), ray-cast.
+    fn box_depth(psi: f32, x: f32, z: f32, w: usize, h: usize, intr: Intrinsics) -> Vec<f32> {
+        let (lo, hi) = ((-3.0f32, -4.0f32), (2.0f32, 1.5f32));
+        let mut out = vec![0f32; w * h];
+        for j in 0..h {
+            for i in 0..w {
+                let r = intr.ray(i as f32 + 0.5, j as f32 + 0.5);
+                // Camera to world: rotation about +y by psi.
+                let (s, c) = psi.sin_cos();
+                let dir = Vec3::new(c * r.x + s * r.z, r.y, -s * r.x + c * r.z);
+                let mut t = f32::INFINITY;
+                for (p, d, a, b) in [(x, dir.x, lo.0, hi.0), (z, dir.z, lo.1, hi.1)] {
+                    if d > 0.0 {
+                        t = t.min((b - p) / d);
+                    } else if d < 0.0 {
+                        t = t.min((a - p) / d);
+                    }
+                }
+                out[j * w + i] = t; // the ray has z = -1: t is the z-depth
+            }
+        }
+        out
+    }
+
+    #[test]
+    fn wrap_quarter_folds_right_angles() {
+        for (a, want) in [
+            (0.1, 0.1),
+            (FRAC_PI_2 + 0.1, 0.1),
+            (-PI + 0.2, 0.2),
+            (0.9, 0.9 - FRAC_PI_2),
+        ] {
+            assert!(
+                (wrap_quarter(a) - want).abs() < 1e-5,
+                "{a} -> {}",
+                wrap_quarter(a)
+            );
+        }
+    }
+
+    #[test]
+    fn a_box_room_gives_the_cameras_yaw_modulo_90_degrees() {
+        let (w, h) = (64, 64);
+        let intr = Intrinsics::from_hfov(w, h, 70.0);
+        let cfg = HeadingConfig::default();
+        for (k, psi) in [0.0f32, 0.3, -0.62, 1.2, 2.9, -2.0].into_iter().enumerate() {
+            let (x, z) = (-0.5 + 0.3 * k as f32, -1.0 + 0.2 * k as f32);
+            let wall = wall_direction(&box_depth(psi, x, z, w, h, intr), w, h, intr, &cfg)
+                .expect("walls in view");
+            // Walls at start-frame direction 0 (mod 90 degrees) are seen at -psi.
+            let err = wrap_quarter(wall.angle + psi);
+            assert!(
+                err.abs() < 2e-3,
+                "psi {psi}: angle {} err {err}",
+                wall.angle
+            );
+            assert!(wall.support > 0.5, "{wall:?}");
+        }
+    }
+
+    #[test]
+    fn no_vertical_surface_no_measurement() {
+        let (w, h) = (16, 16);
+        let intr = Intrinsics::from_hfov(w, h, 70.0);
+        // Every pixel invalid, then a floor seen from above (z-depth constant along rows).
+        assert!(wall_direction(&vec![0.0; w * h], w, h, intr, &HeadingConfig::default()).is_none());
+        let floor: Vec<f32> = (0..w * h)
+            .map(|p| {
+                let v = (p / w) as f32 + 0.5;
+                if v > intr.cy {
+                    1.0 * intr.fy / (v - intr.cy)
+                } else {
+                    0.0
+                }
+            })
+            .collect();
+        assert!(wall_direction(&floor, w, h, intr, &HeadingConfig::default()).is_none());
+    }
+
+    #[test]
+    fn the_heading_is_pinned_to_the_start_walls_and_gated() {
+        let mut hd = ManhattanHeading::default();
+        let wall = |a: f32| {
+            Some(WallDirection {
+                angle: wrap_quarter(a),
+                support: 1.0,
+            })
+        };
+        // Start: walls seen at 0.2 rad, yaw 0.
+        hd.start(wall(0.2));
+        // The camera turned by 1.0 rad (walls at 0.2 - 1.0), the VO says 1.05: pinned to 1.0.
+        let y = hd.correct(1.05, wall(0.2 - 1.0)).unwrap();
+        assert!((y - 1.0).abs() < 1e-5, "{y}");
+        // A quarter turn and more: the right branch is the VO's.
+        let y = hd.correct(2.0, wall(0.2 - 1.97)).unwrap();
+        assert!((y - 1.97).abs() < 1e-5, "{y}");
+        // As a step: from 1.97, the VO says +0.12, the walls +0.1.
+        let d = hd.step_yaw(1.97, 0.12, wall(0.2 - 2.07)).unwrap();
+        assert!((d - 0.1).abs() < 1e-5, "{d}");
+        // Off by more than the gate, or no measurement: nothing.
+        assert_eq!(hd.correct(0.5, wall(0.2 - 0.5 - 0.6)), None);
+        assert_eq!(hd.correct(0.5, None), None);
+        assert_eq!(hd.used, 3);
+    }
+}
