@@ -172,3 +172,34 @@ fn vo_episode_drift_prints_its_line_and_is_byte_identical_twice() {
     assert_eq!(worst, 3, "a picture per episode (fewer than 10)");
     assert!(a.join("episodes-val/tum").read_dir().unwrap().count() == 6);
 }
+
+#[test]
+fn vo_episode_drift_takes_a_policy_as_driver() {
+    let t = tempfile::tempdir().unwrap();
+    let stdout = uvonav_ok(&[
+        "eval-vo",
+        "--episodes",
+        "val",
+        "--limit",
+        "2",
+        "--refine",
+        "1",
+        "--driver",
+        "oracle",
+        "--out",
+        t.path().to_str().unwrap(),
+    ]);
+    assert!(
+        stdout.contains("oracle driving, dead reckoning by VO"),
+        "{stdout}"
+    );
+    let line = stdout
+        .lines()
+        .find(|l| l.starts_with("vo episode drift: "))
+        .unwrap_or_else(|| panic!("{stdout}"));
+    assert!(line.ends_with("of 2 episodes"), "{line}");
+    fails_cleanly(
+        &["eval-vo", "--episodes", "val", "--driver", "no/such/policy"],
+        &["no/such/policy"],
+    );
+}

@@ -75,6 +75,11 @@ pub struct Args {
     /// the start frame's walls, the Manhattan-world prior; `vo`: the estimator's yaw alone).
     #[arg(long, value_enum, default_value = "walls")]
     heading: super::eval_vo_episodes::HeadingArg,
+    /// With --episodes / --scene: who drives: `expert` (the shortest-path follower), `oracle`
+    /// (the shipped GPS+compass policy: the VO under a policy's own, collision-heavier
+    /// trajectories) or a policy folder; policies act deterministically.
+    #[arg(long, default_value = "expert")]
+    driver: String,
     /// With --episodes / --scene: sensor noise on the VO's frames (none, rgb=SIGMA, redwood or
     /// rgb=SIGMA,redwood), as `uvonav eval --noise`.
     #[arg(long, default_value = "none")]
@@ -100,6 +105,7 @@ pub fn run(a: Args) -> Result<()> {
             limit: a.limit,
             estimator: a.estimator,
             heading: a.heading,
+            driver: a.driver,
             noise: a.noise,
             denoise: a.denoise,
             envs: a.envs,

@@ -53,6 +53,9 @@ pub struct Options {
     pub limit: Option<usize>,
     pub estimator: EstimatorArg,
     pub heading: HeadingArg,
+    /// Who drives: `expert`, `oracle` (the shipped GPS+compass policy) or a policy folder
+    /// (deterministic actions).
+    pub driver: String,
     /// Sensor noise on the frames the VO (and the walls) read, and the RGB denoising.
     pub noise: NoiseSpec,
     pub denoise: Option<Denoise>,
@@ -101,6 +104,15 @@ pub fn run(o: Options) -> Result<()> {
     };
     let what = what + o.heading.describe();
     let mut agent = DeadReckoning::new(estimator).with_heading(o.heading.config());
+    if o.driver != "expert" {
+        let dir = match o.driver.as_str() {
+            "oracle" => std::path::Path::new(super::eval::ORACLE_WEIGHTS),
+            folder => std::path::Path::new(folder),
+        };
+        let dir = crate::paths::existing(dir, "--driver policy folder")?;
+        let policy = crate::policy::agent::PolicyAgent::load(&dir, &o.driver, true)?;
+        agent = agent.with_driver(Box::new(policy))?;
+    }
     let out = o.out.join(format!("episodes-{label}"));
     // The dead-reckoned tracks live in memory, so a run starts afresh rather than resuming.
     let run_dir = out.join("run");
@@ -111,7 +123,7 @@ pub fn run(o: Options) -> Result<()> {
     let settings = EvalSettings {
         source: source.clone(),
         episodes: set.episodes.len(),
-        agent: format!("expert driving, dead reckoning by {what}"),
+        agent: format!("{} driving, dead reckoning by {what}", o.driver),
         vo: None,
         noise: o.noise,
         denoise: o.denoise,
@@ -136,7 +148,10 @@ pub fn run(o: Options) -> Result<()> {
     let tracks = agent.into_tracks();
     let errors: Vec<(f32, f32)> = tracks.values().map(|t| t.final_error()).collect();
     let summary = DriftSummary::of(&errors);
-    println!("vo episode drift over {source}: dead reckoning by {what}");
+    println!(
+        "vo episode drift over {source}: {} driving, dead reckoning by {what}",
+        o.driver
+    );
     println!("{}", summary.line());
     let table = drift_report::length_table(&tracks);
     print!("{table}");
@@ -144,7 +159,7 @@ pub fn run(o: Options) -> Result<()> {
     println!("per-step errors by action (estimate minus truth, in the earlier pose's frame):");
     print!("{by_action}");
     let expert = Summary::of(&results);
-    println!("(the driving expert: {})", expert.line(&label, "expert"));
+    println!("(the driver: {})", expert.line(&label, &o.driver));
     drift_report::write(&out, &tracks, &set.episodes, WORST)?;
     let report = serde_json::json!({
         "source": source, "estimator": what, "summary": summary, "by_length": table,

@@ -71,6 +71,14 @@ pub fn goal_point([rho, phi]: [f32; 2]) -> (f32, f32) {
     (-rho * phi.sin(), -rho * phi.cos())
 }
 
+/// The estimator's frame (RGB, depth): the main camera's, or its own (first) extra view.
+fn estimator_frame<'o>(o: &Observation<'o>, own_view: bool) -> (&'o [u8], &'o [f32]) {
+    match own_view {
+        true => (o.views[0].rgb, o.views[0].depth_m),
+        false => (o.rgb, o.depth_m),
+    }
+}
+
 /// The floor-plane pose of a simulator state.
 fn pose_of(s: &AgentState) -> Pose2 {
     Pose2::new(s.position.x, s.position.z, s.yaw_rad)
@@ -89,10 +97,13 @@ pub fn nominal_motion(action: Option<Action>) -> Motion {
     }
 }
 
-/// The expert driving, an estimator dead-reckoning beside it (privileged: the expert and the
-/// report read the true pose; the estimator never does, except [`Estimator::Truth`]).
+/// A driver (the expert by default) driving, an estimator dead-reckoning beside it (privileged:
+/// the expert and the report read the true pose; the estimator never does, except
+/// [`Estimator::Truth`]).
 pub struct DeadReckoning<'a> {
-    expert: ExpertAgent,
+    driver: Box<dyn Agent + 'a>,
+    /// The estimator reads its own view (a driver other than the expert has its own camera).
+    own_view: bool,
     estimator: Estimator<'a>,
     camera: CameraSpec,
     /// The walls' heading prior (None: the estimator's yaw alone).
@@ -109,13 +120,26 @@ impl<'a> DeadReckoning<'a> {
             _ => CameraSpec::new(32, 32),
         };
         Self {
-            expert: ExpertAgent::default(),
+            driver: Box::new(ExpertAgent::default()),
+            own_view: false,
             estimator,
             camera,
             heading: None,
             slots: vec![],
             done: BTreeMap::new(),
         }
+    }
+
+    /// Another driver than the expert (a policy: the drift along its own trajectories); the
+    /// estimator's camera becomes an extra view. A driver with extra views of its own is refused.
+    pub fn with_driver(mut self, driver: Box<dyn Agent + 'a>) -> anyhow::Result<Self> {
+        anyhow::ensure!(
+            driver.extra_cameras().is_empty(),
+            "a driver with cameras of its own beside the main one is not supported"
+        );
+        self.driver = driver;
+        self.own_view = true;
+        Ok(self)
     }
 
     /// Pins the estimator's integrated yaw to the walls (`vo::heading`) when Some.
@@ -135,18 +159,29 @@ impl<'a> DeadReckoning<'a> {
 
 impl Agent for DeadReckoning<'_> {
     fn name(&self) -> String {
-        "expert".into()
+        self.driver.name()
     }
 
     fn camera(&self) -> CameraSpec {
-        self.camera.clone()
+        match self.own_view {
+            true => self.driver.camera(),
+            false => self.camera.clone(),
+        }
+    }
+
+    fn extra_cameras(&self) -> Vec<CameraSpec> {
+        match self.own_view {
+            true => vec![self.camera.clone()],
+            false => vec![],
+        }
     }
 
     fn privileged(&self) -> bool {
         true
     }
 
-    fn reset(&mut self, slot: usize, index: usize, _seed: u64) {
+    fn reset(&mut self, slot: usize, index: usize, seed: u64) {
+        self.driver.reset(slot, index, seed);
         if self.slots.len() <= slot {
             self.slots.resize(slot + 1, None);
         }
@@ -167,12 +202,17 @@ impl Agent for DeadReckoning<'_> {
         envs: Option<&[NavEnv]>,
     ) -> anyhow::Result<Vec<Action>> {
         let envs = envs.ok_or_else(|| anyhow::anyhow!("the expert needs the true pose"))?;
+        // The estimator's frame: the main camera's, or its own view beside a driver's camera.
+        let own_view = self.own_view;
         // The VO's motions for every active slot that has a previous frame, in one batch.
         let mut cues: Vec<Option<Vec<f32>>> = obs
             .par_iter()
             .zip(active)
             .map(|(o, &on)| match (&self.estimator, on) {
-                (Estimator::Vo(v), true) => Some(v.cues(o.rgb, o.depth_m)),
+                (Estimator::Vo(v), true) => {
+                    let (rgb, depth) = estimator_frame(o, own_view);
+                    Some(v.cues(rgb, depth))
+                }
                 _ => None,
             })
             .collect();
@@ -182,7 +222,13 @@ impl Agent for DeadReckoning<'_> {
             .zip(active)
             .map(|(o, &on)| {
                 let cfg = heading.as_ref().filter(|_| on)?;
-                wall_direction(o.depth_m, cam.width, cam.height, cam.intrinsics(), cfg)
+                wall_direction(
+                    estimator_frame(o, own_view).1,
+                    cam.width,
+                    cam.height,
+                    cam.intrinsics(),
+                    cfg,
+                )
             })
             .collect();
         let wall = |i: usize| walls[i];
@@ -217,7 +263,8 @@ impl Agent for DeadReckoning<'_> {
                 vo.insert(*i, m);
             }
         }
-        let actions = self.expert.act(obs, active, Some(envs))?;
+        let driver_envs = self.driver.privileged().then_some(envs);
+        let actions = self.driver.act(obs, active, driver_envs)?;
         for (i, slot) in self.slots.iter_mut().enumerate() {
             let (Some(t), true) = (slot.as_mut(), active.get(i).copied().unwrap_or(false)) else {
                 continue;
