@@ -41,6 +41,10 @@ pub struct Args {
     /// solves the translation alone) or `vo` (the VO's yaw alone, as before).
     #[arg(long, value_enum, default_value = "walls")]
     heading: super::eval_vo_episodes::HeadingArg,
+    /// With the walls' heading: no zero-motion test (by default a pinned step's translation is
+    /// zeroed where standing still explains its two frames about as well: `vo::odometry::Standing`).
+    #[arg(long)]
+    no_standing: bool,
     /// The split whose episodes run (the episodes `uvonav gen-episodes --split` writes).
     #[arg(long, value_enum, default_value = "val")]
     split: super::SplitArg,
@@ -153,7 +157,9 @@ fn make_agent(a: &Args) -> Result<(Box<dyn Agent>, Option<String>)> {
         )),
         GoalArg::Vo => {
             let weights = crate::paths::existing(&a.vo, "VO weights")?;
-            let odometry = Odometry::load(&weights, a.vo_refine)?.with_heading(a.heading.config());
+            let odometry = Odometry::load(&weights, a.vo_refine)?
+                .with_heading(a.heading.config())
+                .with_standing(a.heading.standing(a.no_standing));
             let name = if a.agent == "dropin" {
                 "dropin"
             } else if trained_on_vo {
@@ -165,7 +171,7 @@ fn make_agent(a: &Args) -> Result<(Box<dyn Agent>, Option<String>)> {
                 "{} + {} refinement iterations{}",
                 weights.display(),
                 a.vo_refine,
-                a.heading.describe()
+                a.heading.describe(a.no_standing)
             );
             let sensor = Box::new(VoGoalSensor::new(odometry));
             Ok((

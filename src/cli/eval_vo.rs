@@ -75,6 +75,10 @@ pub struct Args {
     /// the start frame's walls, the Manhattan-world prior; `vo`: the estimator's yaw alone).
     #[arg(long, value_enum, default_value = "walls")]
     heading: super::eval_vo_episodes::HeadingArg,
+    /// With --episodes / --scene and the walls' heading: no zero-motion test (by default a pinned step's translation is
+    /// zeroed where standing still explains its two frames about as well: `vo::odometry::Standing`).
+    #[arg(long)]
+    no_standing: bool,
     /// With --episodes / --scene: who drives: `expert` (the shortest-path follower), `oracle`
     /// (the shipped GPS+compass policy: the VO under a policy's own, collision-heavier
     /// trajectories) or a policy folder; policies act deterministically.
@@ -105,6 +109,7 @@ pub fn run(a: Args) -> Result<()> {
             limit: a.limit,
             estimator: a.estimator,
             heading: a.heading,
+            no_standing: a.no_standing,
             driver: a.driver,
             noise: a.noise,
             denoise: a.denoise,

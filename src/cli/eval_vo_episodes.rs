@@ -8,7 +8,7 @@ use crate::eval::drift::{DeadReckoning, Estimator};
 use crate::eval::drift_report::{self, DriftSummary};
 use crate::eval::{evaluate, Denoise, EvalSettings, NoiseSpec, RunOptions, Sensors, Summary};
 use crate::vo::heading::HeadingConfig;
-use crate::vo::odometry::Odometry;
+use crate::vo::odometry::{Odometry, Standing};
 use anyhow::{Context, Result};
 use sim::env::EnvConfig;
 use std::path::PathBuf;
@@ -37,10 +37,17 @@ impl HeadingArg {
         (self == HeadingArg::Walls).then(HeadingConfig::default)
     }
 
-    pub fn describe(self) -> &'static str {
-        match self {
-            HeadingArg::Vo => "",
-            HeadingArg::Walls => ", heading pinned to the walls",
+    /// The zero-motion test of the pinned steps (only with the walls, and unless `off`).
+    pub fn standing(self, off: bool) -> Option<Standing> {
+        (self == HeadingArg::Walls && !off).then(Standing::default)
+    }
+
+    /// What holds the heading (and whether the zero-motion test runs), for reports.
+    pub fn describe(self, no_standing: bool) -> &'static str {
+        match (self, self.standing(no_standing).is_some()) {
+            (HeadingArg::Vo, _) => "",
+            (HeadingArg::Walls, false) => ", heading pinned to the walls",
+            (HeadingArg::Walls, true) => ", heading pinned to the walls, zero-motion test",
         }
     }
 }
@@ -53,6 +60,8 @@ pub struct Options {
     pub limit: Option<usize>,
     pub estimator: EstimatorArg,
     pub heading: HeadingArg,
+    /// No zero-motion test of the pinned steps.
+    pub no_standing: bool,
     /// Who drives: `expert`, `oracle` (the shipped GPS+compass policy) or a policy folder
     /// (deterministic actions).
     pub driver: String,
@@ -85,7 +94,9 @@ pub fn run(o: Options) -> Result<()> {
         0,
     )?;
     let vo = match o.estimator {
-        EstimatorArg::Vo => Some(Odometry::load(&o.weights, o.refine)?),
+        EstimatorArg::Vo => Some(
+            Odometry::load(&o.weights, o.refine)?.with_standing(o.heading.standing(o.no_standing)),
+        ),
         EstimatorArg::Nominal => None,
     };
     let (estimator, what) = match &vo {
@@ -102,7 +113,9 @@ pub fn run(o: Options) -> Result<()> {
             "the commanded motions (nominal)".to_string(),
         ),
     };
-    let what = what + o.heading.describe();
+    let what = what
+        + o.heading
+            .describe(o.no_standing || o.estimator != EstimatorArg::Vo);
     let mut agent = DeadReckoning::new(estimator).with_heading(o.heading.config());
     if o.driver != "expert" {
         let dir = match o.driver.as_str() {

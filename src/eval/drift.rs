@@ -7,7 +7,7 @@
 use super::agent::{Agent, ExpertAgent, Observation};
 use crate::se2::{wrap_angle, Motion, Pose2};
 use crate::vo::heading::{wall_direction, HeadingConfig, ManhattanHeading};
-use crate::vo::odometry::Odometry;
+use crate::vo::odometry::{Odometry, StepPrior};
 use rayon::prelude::*;
 use sim::agent::{Action, AgentState};
 use sim::env::NavEnv;
@@ -250,16 +250,18 @@ impl Agent for DeadReckoning<'_> {
             // The network's yaw picks the walls' branch; where the walls pin the step's yaw,
             // the refinement solves the translation alone.
             let net = v.network(&pairs_only)?;
-            let yaws: Vec<Option<f32>> = pairs
+            let priors: Vec<StepPrior> = pairs
                 .iter()
                 .zip(&net)
                 .map(|((i, _), n)| {
                     let t = self.slots[*i].as_mut().expect("paired");
                     let prev_yaw = t.estimated.last().expect("a start pose").yaw;
-                    t.heading.step_yaw(prev_yaw, n.dyaw, wall(*i))
+                    let yaw = t.heading.step_yaw(prev_yaw, n.dyaw, wall(*i));
+                    let p = &obs[*i].proprio;
+                    StepPrior::new(yaw, p.prev_action, p.collided)
                 })
                 .collect();
-            for ((i, _), m) in pairs.iter().zip(v.refine(&pairs_only, &net, &yaws)) {
+            for ((i, _), m) in pairs.iter().zip(v.refine(&pairs_only, &net, &priors)) {
                 vo.insert(*i, m);
             }
         }

@@ -203,7 +203,11 @@ impl Agent for PolicyAgent {
                     })
                     .collect::<Result<_>>()?;
                 let start: Vec<[f32; 2]> = obs.iter().map(|o| o.proprio.pointgoal).collect();
-                vo.goals(&frames, &start, active)?
+                let proprio: Vec<_> = obs
+                    .iter()
+                    .map(|o| (o.proprio.prev_action, o.proprio.collided))
+                    .collect();
+                vo.goals(&frames, &start, &proprio, active)?
             }
         };
         for (i, o) in obs.iter().enumerate() {

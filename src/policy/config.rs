@@ -32,6 +32,10 @@ pub struct VoSection {
     /// prior; false: the VO's yaw alone, as the runs before it).
     #[serde(default)]
     pub walls: bool,
+    /// With the walls: the zero-motion test of the pinned steps (`vo::odometry::Standing`;
+    /// false: none, as the runs before it).
+    #[serde(default)]
+    pub standing: bool,
 }
 
 impl VoSection {
@@ -39,7 +43,10 @@ impl VoSection {
     pub fn odometry(&self) -> anyhow::Result<crate::vo::odometry::Odometry> {
         let weights = crate::paths::existing(&self.weights, "the policy's VO weights")?;
         let heading = self.walls.then(crate::vo::heading::HeadingConfig::default);
-        Ok(crate::vo::odometry::Odometry::load(&weights, self.refine)?.with_heading(heading))
+        let standing = (self.walls && self.standing).then(crate::vo::odometry::Standing::default);
+        Ok(crate::vo::odometry::Odometry::load(&weights, self.refine)?
+            .with_heading(heading)
+            .with_standing(standing))
     }
 }
 

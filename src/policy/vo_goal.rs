@@ -6,9 +6,10 @@
 use crate::eval::drift::goal_point;
 use crate::se2::{Motion, Pose2};
 use crate::vo::heading::{ManhattanHeading, WallDirection};
-use crate::vo::odometry::Odometry;
+use crate::vo::odometry::{Odometry, StepPrior};
 use anyhow::Result;
 use rayon::prelude::*;
+use sim::agent::Action;
 use sim::render::CameraSpec;
 
 /// The goal (x right, z back, metres) of the agent's frame as the pointgoal (rho m, phi rad,
@@ -106,12 +107,14 @@ impl VoGoalSensor {
     }
 
     /// The dead-reckoned pointgoal of every slot: `frames[i]` is slot i's VO-camera frame (RGB,
-    /// depth in metres), `start_goals[i]` its static pointgoal; inactive slots get [0, 0] and
-    /// keep their state. The motions of all slots with a previous frame run as one VO batch.
+    /// depth in metres), `start_goals[i]` its static pointgoal, `proprio[i]` the action that led
+    /// into the frame and the collision bit it returned; inactive slots get [0, 0] and keep
+    /// their state. The motions of all slots with a previous frame run as one VO batch.
     pub fn goals(
         &mut self,
         frames: &[(&[u8], &[f32])],
         start_goals: &[[f32; 2]],
+        proprio: &[(Option<Action>, bool)],
         active: &[bool],
     ) -> Result<Vec<[f32; 2]>> {
         let n = frames.len();
@@ -143,11 +146,12 @@ impl VoGoalSensor {
         // The network's yaw picks the walls' branch; where the walls pin the step's yaw, the
         // refinement solves the translation alone.
         let net = odo.network(&pairs)?;
-        let mut yaws = Vec::with_capacity(pairs.len());
+        let mut priors = Vec::with_capacity(pairs.len());
         for (&i, n) in with_prev.iter().zip(&net) {
-            yaws.push(self.slots[i].goal.pin_step(n.dyaw, walls[i]));
+            let yaw = self.slots[i].goal.pin_step(n.dyaw, walls[i]);
+            priors.push(StepPrior::new(yaw, proprio[i].0, proprio[i].1));
         }
-        let motions = odo.refine(&pairs, &net, &yaws);
+        let motions = odo.refine(&pairs, &net, &priors);
         let mut motion_of = vec![None; n];
         for (&i, m) in with_prev.iter().zip(motions) {
             motion_of[i] = Some(m);
@@ -273,7 +277,12 @@ mod tests {
                     .renderer
                     .render(&cam, &cam.pose_of(&env.true_state()));
                 let got = sensor
-                    .goals(&[(&frame.rgb, &frame.depth_m)], &[start], &[true])
+                    .goals(
+                        &[(&frame.rgb, &frame.depth_m)],
+                        &[start],
+                        &[(env.proprio().prev_action, env.proprio().collided)],
+                        &[true],
+                    )
                     .unwrap()[0];
                 // Privileged in this test only: the truth the estimate is checked against.
                 let (e, t) = (

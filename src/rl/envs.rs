@@ -89,7 +89,13 @@ impl<'a> Envs<'a> {
             .iter()
             .map(|e| e.proprio().pointgoal)
             .collect();
-        let goals = vo.goals(&frames, &start, active)?;
+        let proprio: Vec<_> = self
+            .batch
+            .envs
+            .iter()
+            .map(|e| (e.proprio().prev_action, e.proprio().collided))
+            .collect();
+        let goals = vo.goals(&frames, &start, &proprio, active)?;
         for (i, g) in goals.into_iter().enumerate() {
             if active[i] {
                 self.vo_goal[i] = g;

@@ -231,10 +231,10 @@ pub fn train_with(cfg: &TrainPolicyConfig, out: &Path, comm: &dyn Comm) -> Resul
                 "train-policy: GPS-free goal from the VO {} ({} refinement iterations{})",
                 v.weights.display(),
                 v.refine,
-                if v.walls {
-                    ", heading pinned to the walls"
-                } else {
-                    ""
+                match (v.walls, v.standing) {
+                    (true, true) => ", heading pinned to the walls, zero-motion test",
+                    (true, false) => ", heading pinned to the walls",
+                    (false, _) => "",
                 }
             );
             Some(VoGoalSensor::new(v.odometry()?))

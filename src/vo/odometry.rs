@@ -7,7 +7,9 @@ use super::data::cue_pair_input;
 use super::eval::{refine_config, REFINE_LEVELS};
 use super::heading::{wall_direction, HeadingConfig, ManhattanHeading, WallDirection};
 use super::model::Weights;
-use super::refine::pyramid::{action_space_starts, refine_pose_multistart, refine_pose_pyramid};
+use super::refine::pyramid::{
+    action_space_starts, refine_pose_multistart, refine_pose_pyramid, standing_explains,
+};
 use super::refine::RefineConfig;
 use crate::se2::Motion;
 use anyhow::Result;
@@ -34,6 +36,67 @@ pub struct Odometry {
     starts: Vec<[f32; 3]>,
     /// The walls' heading prior (None: the VO's yaw alone).
     heading: Option<HeadingConfig>,
+    /// The zero-motion test of the translation-only refinement (None: never).
+    standing: Option<Standing>,
+}
+
+/// What the agent knows of a step besides its two frames.
+#[derive(Clone, Copy, Debug, Default, PartialEq)]
+pub struct StepPrior {
+    /// The step's yaw change pinned by the walls (`vo::heading`); None: the VO's own.
+    pub yaw: Option<f32>,
+    /// The step was a forward move its collision bit says was blocked (no sliding: the agent
+    /// stopped where it touched, often where it stood).
+    pub blocked: bool,
+}
+
+impl StepPrior {
+    /// The prior of a step from the walls' pinned yaw and the agent's own proprioception: the
+    /// action it took into the later frame and the collision bit that step returned.
+    pub fn new(yaw: Option<f32>, action: Option<sim::agent::Action>, collided: bool) -> Self {
+        Self {
+            yaw,
+            blocked: collided && action == Some(sim::agent::Action::MoveForward),
+        }
+    }
+}
+
+/// The zero-motion test after the translation-only refinement: where the robust photometric
+/// cost of standing still (the refined yaw, no translation) is within `1 + margin` of the
+/// refined pose's, the step's translation is zero. An agent pressed against a wall sees a
+/// close, weakly textured surface, and the refinement drifts there by millimetres a step that
+/// add up over the hundreds of blocked steps of a long episode. The margins were chosen on the
+/// drift of the first 355 val episodes driven by the oracle policy (`eval-vo --episodes val
+/// --driver oracle --limit 355`, see docs/results/vo.md).
+#[derive(Clone, Copy, Debug, PartialEq)]
+pub struct Standing {
+    /// For a forward step the collision bit says was blocked.
+    pub blocked_margin: f64,
+    /// For every other step.
+    pub margin: f64,
+}
+
+impl Standing {
+    fn margin(&self, blocked: bool) -> f64 {
+        if blocked {
+            self.blocked_margin
+        } else {
+            self.margin
+        }
+    }
+}
+
+impl Default for Standing {
+    fn default() -> Self {
+        // Oracle-driven drift of the first 355 val episodes within 0.36 m: 82.3% without the
+        // test, 90.1% at 0.05 for every step, 93.5% at 0.2 for every step (turns' small
+        // translations zeroed: their per-step error rises 10%), 92.1% at these (every kind of
+        // step at its lowest per-step error; mean final error 0.141 m against 0.191 m).
+        Self {
+            blocked_margin: 0.2,
+            margin: 0.05,
+        }
+    }
 }
 
 impl Odometry {
@@ -49,12 +112,19 @@ impl Odometry {
             refine,
             starts: action_space_starts(env.forward_step_m, env.turn_step_rad),
             heading: None,
+            standing: None,
         })
     }
 
     /// Pins the integrated yaw to the walls (`vo::heading`) when `heading` is Some.
     pub fn with_heading(mut self, heading: Option<HeadingConfig>) -> Self {
         self.heading = heading;
+        self
+    }
+
+    /// Zeroes the translation of pinned steps that standing still explains (see [`Standing`]).
+    pub fn with_standing(mut self, standing: Option<Standing>) -> Self {
+        self.standing = standing;
         self
     }
 
@@ -100,7 +170,7 @@ impl Odometry {
     /// the earlier one's frame.
     pub fn estimate(&self, pairs: &[(&[f32], &[f32])]) -> Result<Vec<Motion>> {
         let net = self.network(pairs)?;
-        Ok(self.refine(pairs, &net, &vec![None; pairs.len()]))
+        Ok(self.refine(pairs, &net, &vec![StepPrior::default(); pairs.len()]))
     }
 
     /// The network's estimate of each pair (no refinement).
@@ -125,23 +195,25 @@ impl Odometry {
     }
 
     /// The refinement of each pair's network estimate `net[i]` (returned as is without one).
-    /// Where `yaw[i]` is Some, the step's yaw is held there (known from the walls) and only
-    /// the translation is refined: from the network's estimate alone, over two pyramid levels,
-    /// until a step moves it by less than 0.1 mm (see [`PINNED_LEVELS`]).
+    /// Where `priors[i].yaw` is Some, the step's yaw is held there (known from the walls) and
+    /// only the translation is refined: from the network's estimate alone, over two pyramid
+    /// levels, until a step moves it by less than 0.1 mm (see [`PINNED_LEVELS`]); then, with
+    /// [`Standing`], the translation is zeroed where standing still explains the pair about as
+    /// well.
     pub fn refine(
         &self,
         pairs: &[(&[f32], &[f32])],
         net: &[Motion],
-        yaw: &[Option<f32>],
+        priors: &[StepPrior],
     ) -> Vec<Motion> {
-        assert!(net.len() == pairs.len() && yaw.len() == pairs.len());
+        assert!(net.len() == pairs.len() && priors.len() == pairs.len());
         let m = &self.weights.meta;
         let Some(cfg) = &self.refine else {
             return net
                 .iter()
-                .zip(yaw)
-                .map(|(n, y)| Motion {
-                    dyaw: y.unwrap_or(n.dyaw),
+                .zip(priors)
+                .map(|(n, p)| Motion {
+                    dyaw: p.yaw.unwrap_or(n.dyaw),
                     ..*n
                 })
                 .collect();
@@ -154,9 +226,9 @@ impl Odometry {
         pairs
             .par_iter()
             .zip(net)
-            .zip(yaw)
-            .map(|(((a, b), n), y)| {
-                let r = match y {
+            .zip(priors)
+            .map(|(((a, b), n), p)| {
+                let r = match &p.yaw {
                     None => refine_pose_multistart(
                         a,
                         b,
@@ -179,6 +251,12 @@ impl Odometry {
                         PINNED_LEVELS,
                     ),
                 };
+                if let (Some(st), Some(_)) = (&self.standing, p.yaw) {
+                    let margin = st.margin(p.blocked);
+                    if standing_explains(a, b, m.width, m.height, m.hfov_deg, r, &held, margin) {
+                        return motion_of([0.0, 0.0, r[2]]);
+                    }
+                }
                 motion_of(r)
             })
             .collect()
@@ -190,5 +268,84 @@ fn motion_of(r: [f32; 3]) -> Motion {
         dx: r[0],
         dz: r[1],
         dyaw: r[2],
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use crate::eval::episodes::split_episodes;
+    use crate::eval::EpisodeSet;
+    use crate::se2::Pose2;
+    use sim::agent::{Action, AgentState};
+    use sim::env::{EnvConfig, NavEnv};
+    use sim::noise::actuation::ActuationNoise;
+    use sim::scene::apartment::Split;
+
+    /// The shipped VO's translation-only refinement on rendered frames of a val scene, with the
+    /// yaw held at the truth: with the zero-motion test, a step that only turned (as a forward
+    /// step blocked at once does, by the actuation's yaw noise) comes out with no translation,
+    /// and a free forward step keeps its 25 cm. The true poses only place the camera here.
+    #[test]
+    fn the_standing_test_zeroes_a_turn_in_place_and_keeps_a_forward_step() {
+        let root = Path::new(env!("CARGO_MANIFEST_DIR"));
+        let load = |standing: Option<Standing>| {
+            Odometry::load(&root.join("assets/vo/cpu/model.safetensors"), 2)
+                .unwrap()
+                .with_heading(Some(HeadingConfig::default()))
+                .with_standing(standing)
+        };
+        let (with, without) = (load(Some(Standing::default())), load(None));
+        let eps = split_episodes(Split::Val, 2, 5, Some(1)).unwrap();
+        let set = EpisodeSet::new(eps, false, "val").unwrap();
+        let ep = &set.episodes[0];
+        let cfg = EnvConfig {
+            actuation: ActuationNoise::noiseless(),
+            ..EnvConfig::default()
+        };
+        let mut env = NavEnv::new(set.scenes[&ep.scene_id].clone(), cfg, ep, 0).unwrap();
+        // The first free forward step of a turning search from the start.
+        let mut before = env.true_state();
+        for _ in 0..24 {
+            env.step(Action::MoveForward);
+            if !env.proprio().collided {
+                break;
+            }
+            env.step(Action::TurnLeft);
+            before = env.true_state();
+        }
+        assert!(!env.proprio().collided, "no free forward step found");
+        let after = env.true_state();
+        let turned = AgentState {
+            yaw_rad: before.yaw_rad + 0.05,
+            ..before
+        };
+        let cam = with.camera();
+        let cues = |s: &AgentState| {
+            let f = env.assets().renderer.render(&cam, &cam.pose_of(s));
+            with.cues(&f.rgb, &f.depth_m)
+        };
+        let pose = |s: &AgentState| Pose2::new(s.position.x, s.position.z, s.yaw_rad);
+        let (c0, c_turned, c_forward) = (cues(&before), cues(&turned), cues(&after));
+        let truth = pose(&before).relative(&pose(&after));
+        assert!(truth.dz < -0.2, "{truth:?}");
+        let pairs = [(&c0[..], &c_turned[..]), (&c0[..], &c_forward[..])];
+        let net = with.network(&pairs).unwrap();
+        let priors = [
+            StepPrior::new(Some(0.05), Some(Action::MoveForward), true),
+            StepPrior::new(Some(truth.dyaw), Some(Action::MoveForward), false),
+        ];
+        let on = with.refine(&pairs, &net, &priors);
+        let off = without.refine(&pairs, &net, &priors);
+        assert_eq!((on[0].dx, on[0].dz), (0.0, 0.0), "{:?}", on[0]);
+        assert_eq!(on[0].dyaw, 0.05);
+        assert!(
+            off[0].dx != 0.0 || off[0].dz != 0.0,
+            "the refinement alone is not exactly at rest: {:?}",
+            off[0]
+        );
+        assert_eq!(on[1], off[1], "the forward step is kept as refined");
+        let err = (on[1].dx - truth.dx).hypot(on[1].dz - truth.dz);
+        assert!(err < 0.02, "{:?} vs {truth:?}", on[1]);
     }
 }

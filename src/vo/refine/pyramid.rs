@@ -174,3 +174,29 @@ pub fn refine_pose_multistart(
         from_net
     }
 }
+
+/// Whether standing still with `m`'s yaw, `[0, 0, m[2]]`, explains the pair at full resolution
+/// about as well as `m`: its robust cost is at most `1 + margin` times `m`'s on the pixels both
+/// keep valid (at least a quarter of the image). The zero-motion test of a step whose refined
+/// translation is within the noise of none (an agent pressed against a wall).
+#[allow(clippy::too_many_arguments)]
+pub fn standing_explains(
+    a: &[f32],
+    b: &[f32],
+    w: usize,
+    h: usize,
+    hfov_deg: f32,
+    m: [f32; 3],
+    cfg: &RefineConfig,
+    margin: f64,
+) -> bool {
+    let pair = Pair {
+        a,
+        b,
+        w,
+        h,
+        intr: Intrinsics::from_hfov(w, h, hfov_deg),
+    };
+    let (moved, standing, shared) = pair.compare(m, [0.0, 0.0, m[2]], cfg);
+    4 * shared >= w * h && standing <= moved * (1.0 + margin)
+}

@@ -15,7 +15,7 @@ use std::sync::Arc;
 use std::time::Instant;
 use uvonav::cli::HeadingArg;
 use uvonav::vo::heading::WallDirection;
-use uvonav::vo::odometry::Odometry;
+use uvonav::vo::odometry::{Odometry, StepPrior};
 
 /// `cargo xtask bench vo-step`'s flags.
 #[derive(clap::Args)]
@@ -34,6 +34,10 @@ pub struct Args {
     /// refinement (multi-start, three levels).
     #[arg(long, value_enum, default_value = "walls")]
     heading: HeadingArg,
+    /// With the walls' heading: no zero-motion test (by default a pinned step's translation is
+    /// zeroed where standing still explains its two frames about as well: `vo::odometry::Standing`).
+    #[arg(long)]
+    no_standing: bool,
     /// Seconds of timed steps (at least 3 batches).
     #[arg(long, default_value_t = 10.0)]
     seconds: f64,
@@ -45,7 +49,8 @@ pub fn run(a: &Args) -> Result<()> {
         &uvonav::paths::existing(&a.weights, "VO weights")?,
         a.refine,
     )?
-    .with_heading(heading);
+    .with_heading(heading)
+    .with_standing(a.heading.standing(a.no_standing));
     let alone = Odometry::load(&uvonav::paths::existing(&a.weights, "VO weights")?, 0)?;
     let cam = vo.camera();
     let assets = Arc::new(SceneAssets::new(
@@ -94,6 +99,7 @@ pub fn run(a: &Args) -> Result<()> {
     let before = cues(&batch);
     let walls_before = walls(&batch);
     batch.step(&vec![Action::MoveForward; a.envs]);
+    let collided: Vec<bool> = batch.envs.iter().map(|e| e.proprio().collided).collect();
     let after = cues(&batch);
     let pairs: Vec<(&[f32], &[f32])> = before
         .iter()
@@ -115,16 +121,17 @@ pub fn run(a: &Args) -> Result<()> {
                 .collect()
         };
         let net = o.network(&pairs)?;
-        let yaws: Vec<Option<f32>> = net
+        let priors: Vec<StepPrior> = net
             .iter()
             .enumerate()
             .map(|(i, n)| {
                 let mut h = o.episode_heading();
                 h.start(walls_before[i]);
-                h.step_yaw(0.0, n.dyaw, walls_after[i])
+                let yaw = h.step_yaw(0.0, n.dyaw, walls_after[i]);
+                StepPrior::new(yaw, Some(Action::MoveForward), collided[i])
             })
             .collect();
-        std::hint::black_box(o.refine(&pairs, &net, &yaws));
+        std::hint::black_box(o.refine(&pairs, &net, &priors));
         Ok(())
     };
     let time = |o: &Odometry, with_cues: bool| -> Result<f64> {
