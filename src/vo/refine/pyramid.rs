@@ -72,6 +72,30 @@ fn refine_down(
     m
 }
 
+/// The robust costs of poses `m` and `cand` on the pixels both keep valid, when those are at
+/// least a quarter of the image (None: too few to compare).
+#[allow(clippy::too_many_arguments)]
+fn shared_costs(
+    a: &[f32],
+    b: &[f32],
+    w: usize,
+    h: usize,
+    hfov_deg: f32,
+    m: [f32; 3],
+    cand: [f32; 3],
+    cfg: &RefineConfig,
+) -> Option<(f64, f64)> {
+    let pair = Pair {
+        a,
+        b,
+        w,
+        h,
+        intr: Intrinsics::from_hfov(w, h, hfov_deg),
+    };
+    let (at_m, at_cand, shared) = pair.compare(m, cand, cfg);
+    (4 * shared >= w * h).then_some((at_m, at_cand))
+}
+
 /// Whether `cand` has a lower robust cost than `best` on the pixels both keep valid (at least
 /// a quarter of the image), at pyramid level `level`.
 fn beats(
@@ -83,16 +107,7 @@ fn beats(
     cfg: &RefineConfig,
 ) -> bool {
     let (pa, pb, pw, ph) = &pyr[level];
-    let intr = Intrinsics::from_hfov(*pw, *ph, hfov_deg);
-    let pair = Pair {
-        a: pa,
-        b: pb,
-        w: *pw,
-        h: *ph,
-        intr,
-    };
-    let (now, then, shared) = pair.compare(best, cand, cfg);
-    4 * shared >= pw * ph && then < now
+    shared_costs(pa, pb, *pw, *ph, hfov_deg, best, cand, cfg).is_some_and(|(now, then)| then < now)
 }
 
 /// Coarse to fine: `levels` pyramid levels (1 = full resolution only), refining at the coarsest
@@ -190,13 +205,6 @@ pub fn standing_explains(
     cfg: &RefineConfig,
     margin: f64,
 ) -> bool {
-    let pair = Pair {
-        a,
-        b,
-        w,
-        h,
-        intr: Intrinsics::from_hfov(w, h, hfov_deg),
-    };
-    let (moved, standing, shared) = pair.compare(m, [0.0, 0.0, m[2]], cfg);
-    4 * shared >= w * h && standing <= moved * (1.0 + margin)
+    shared_costs(a, b, w, h, hfov_deg, m, [0.0, 0.0, m[2]], cfg)
+        .is_some_and(|(moved, standing)| standing <= moved * (1.0 + margin))
 }
