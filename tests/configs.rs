@@ -118,3 +118,31 @@ fn every_policy_config_loads_and_round_trips() {
         (341, 192, 32, 512)
     );
 }
+
+/// Training's success radius and DD-PPO's `sync_frac`: the standard defaults, the tight-radius
+/// experiment's 0.2 m, and clear refusals out of range.
+#[test]
+fn policy_configs_check_the_success_radius_and_sync_frac() {
+    use uvonav::policy::config::TrainPolicyConfig;
+    let dir = root().join("configs/policy");
+    let shipped = TrainPolicyConfig::load(&dir.join("finetune-cpu.toml")).unwrap();
+    assert_eq!(shipped.env.success_distance_m, 0.36);
+    assert_eq!(shipped.train.sync_frac, 0.6);
+    let tight_path = dir.join("finetune-tight-cpu.toml");
+    let tight = TrainPolicyConfig::load(&tight_path).unwrap();
+    assert_eq!(tight.env.success_distance_m, 0.2);
+    let text = std::fs::read_to_string(&tight_path).unwrap();
+    let tmp = tempfile::tempdir().unwrap();
+    let refused = |from: &str, to: &str| {
+        let p = tmp.path().join("c.toml");
+        std::fs::write(&p, text.replace(from, to)).unwrap();
+        format!("{:#}", TrainPolicyConfig::load(&p).unwrap_err())
+    };
+    let e = refused("success_distance_m = 0.2", "success_distance_m = 0.5");
+    assert!(
+        e.contains("env.success_distance_m must be in (0, 0.36]"),
+        "{e}"
+    );
+    let e = refused("seed = 8", "seed = 8\nsync_frac = 0.0");
+    assert!(e.contains("train.sync_frac must be in (0, 1]"), "{e}");
+}

@@ -315,3 +315,113 @@ fn two_mpi_workers_train_one_policy() {
     let b = std::fs::read(run.join("rank-1/model.safetensors")).unwrap();
     assert_eq!(a, b, "both workers saved the same weights");
 }
+
+/// A group of three workers seen from worker 0, where the other two have always finished
+/// their rollouts already (and hold the same gradients as worker 0: the mean is worker 0's).
+struct AlwaysLast;
+
+impl uvonav::rl::dist::Comm for AlwaysLast {
+    fn rank(&self) -> usize {
+        0
+    }
+    fn size(&self) -> usize {
+        3
+    }
+    fn all_reduce_mean(&self, _buf: &mut [f32]) -> anyhow::Result<()> {
+        Ok(())
+    }
+    fn broadcast_from_first(&self, _buf: &mut [f32]) -> anyhow::Result<()> {
+        Ok(())
+    }
+    fn sum_u64(&self, x: u64) -> anyhow::Result<u64> {
+        // Worker 0's own count (what the others add is not simulated).
+        Ok(x)
+    }
+    fn announce_done(&self, _round: u64) -> anyhow::Result<()> {
+        Ok(())
+    }
+    fn others_done(&self, _round: u64) -> anyhow::Result<usize> {
+        Ok(2)
+    }
+    fn finish_round(&self, _round: u64) -> anyhow::Result<()> {
+        Ok(())
+    }
+}
+
+/// DD-PPO's pre-emption through the whole runner: a worker that is always the last of three
+/// cuts every rollout at a quarter (2 of 8 steps), learns from the cut rollouts (GAE, PPO, and
+/// imitation with a replay that keeps whole rollouts only) and counts the frames it collected.
+#[test]
+fn a_straggler_cuts_its_rollouts_at_a_quarter() {
+    let tmp = tempfile::tempdir().unwrap();
+    let cfg = tmp.path().join("tiny.toml");
+    let tiny = TINY
+        .replace("frames = 320", "frames = 64")
+        .replace("seed = 3", "seed = 3\nsync_frac = 0.6");
+    std::fs::write(&cfg, tiny).unwrap();
+    let cfg = uvonav::policy::config::TrainPolicyConfig::load(&cfg).unwrap();
+    let run = tmp.path().join("run");
+    let state = uvonav::rl::runner::train_with(&cfg, &run, &AlwaysLast).unwrap();
+    // 128 frames in updates of 2 environments x 2 steps.
+    assert_eq!((state.frames, state.updates), (128, 32));
+    assert_eq!(updates_done(&run), 32);
+}
+
+/// Three MPI workers, where DD-PPO's pre-emption can cut a straggler's rollout (two of three
+/// done is above 60%; with two workers it never is): however the cuts fall, the workers end
+/// with the same weights, say how many rollouts were cut, and count only the frames collected.
+#[cfg(feature = "mpi")]
+#[test]
+fn three_mpi_workers_preempt_stragglers_and_agree() {
+    let tmp = tempfile::tempdir().unwrap();
+    let cfg = tmp.path().join("tiny.toml");
+    std::fs::write(&cfg, TINY).unwrap();
+    let run = tmp.path().join("run");
+    let out = Command::new("mpirun")
+        .env("OMPI_ALLOW_RUN_AS_ROOT", "1")
+        .env("OMPI_ALLOW_RUN_AS_ROOT_CONFIRM", "1")
+        .args(["--oversubscribe", "-np", "3"])
+        .arg(env!("CARGO_BIN_EXE_uvonav"))
+        .args(["--quiet", "train-policy", "--config"])
+        .arg(&cfg)
+        .arg("--out")
+        .arg(&run)
+        .output()
+        .expect("mpirun (apt-get install openmpi-bin libopenmpi-dev)");
+    let (stdout, stderr) = (
+        String::from_utf8_lossy(&out.stdout),
+        String::from_utf8_lossy(&out.stderr),
+    );
+    assert!(out.status.success(), "{stderr}");
+    assert!(stderr.contains("the 3 workers' weights agree"), "{stderr}");
+    let cut_line = stderr
+        .lines()
+        .find(|l| l.contains("rollouts cut short by DD-PPO's pre-emption"))
+        .unwrap_or_else(|| panic!("{stderr}"));
+    let words: Vec<&str> = cut_line.split_whitespace().collect();
+    let (cut, rollouts): (u64, u64) = (words[1].parse().unwrap(), words[3].parse().unwrap());
+    assert!(cut <= rollouts, "{cut_line}");
+    let updates = updates_done(&run);
+    assert_eq!(rollouts, 3 * updates, "{cut_line}");
+    // Each update collects 16 frames per worker, fewer where a rollout was cut (4 frames at
+    // least: a quarter of 8 steps x 2 environments); the run stops at 640 frames or more.
+    let frames: u64 = std::fs::read_to_string(run.join("state.json"))
+        .ok()
+        .and_then(|s| serde_json::from_str::<serde_json::Value>(&s).ok())
+        .and_then(|v| v["frames"].as_u64())
+        .unwrap();
+    assert!(
+        frames >= 640 && frames <= 48 * updates,
+        "{frames} frames in {updates} updates"
+    );
+    assert!(
+        frames >= 48 * updates - 12 * cut,
+        "{frames} frames, {cut} cut"
+    );
+    let a = std::fs::read(run.join("model.safetensors")).unwrap();
+    for r in 1..3 {
+        let b = std::fs::read(run.join(format!("rank-{r}/model.safetensors"))).unwrap();
+        assert_eq!(a, b, "worker {r} saved the same weights as worker 0");
+    }
+    assert!(stdout.contains("train-policy: "), "{stdout}");
+}

@@ -14,7 +14,9 @@ use crate::render::{raster::with_scratch, CameraSpec, RenderOptions, Renderer};
 use crate::rng::Rng;
 use crate::scene::Scene;
 use crate::task::episode::Episode;
-use crate::task::measures::{polar_pointgoal, EpisodeMeasures, Metrics, MAX_EPISODE_STEPS};
+use crate::task::measures::{
+    polar_pointgoal, EpisodeMeasures, Metrics, MAX_EPISODE_STEPS, SUCCESS_DISTANCE_M,
+};
 use glam::Vec3;
 use rayon::prelude::*;
 use std::sync::Arc;
@@ -59,6 +61,9 @@ pub struct EnvConfig {
     pub forward_step_m: f32,
     pub turn_step_rad: f32,
     pub max_steps: usize,
+    /// Success (and its reward) needs a stop closer than this: 0.36 m, the standard; only a
+    /// training run sets another (`EpisodeMeasures::with_success_distance`).
+    pub success_distance_m: f32,
 }
 
 impl Default for EnvConfig {
@@ -69,6 +74,7 @@ impl Default for EnvConfig {
             forward_step_m: 0.25,
             turn_step_rad: 10f32.to_radians(),
             max_steps: MAX_EPISODE_STEPS,
+            success_distance_m: SUCCESS_DISTANCE_M,
         }
     }
 }
@@ -157,7 +163,8 @@ impl NavEnv {
             pointgoal: polar_pointgoal(&state, goal),
         };
         Ok(Self {
-            measures: EpisodeMeasures::new(d0, start),
+            measures: EpisodeMeasures::new(d0, start)
+                .with_success_distance(config.success_distance_m),
             assets,
             config,
             state,

@@ -63,6 +63,15 @@ pub struct EnvSection {
     pub scenes: Option<usize>,
     /// The camera's horizontal field of view, degrees.
     pub hfov_deg: f32,
+    /// Training only: success (and its reward) needs a stop closer than this (default 0.36 m,
+    /// the standard, which evaluation always uses). A tighter radius teaches a GPS-free agent,
+    /// whose goal estimate drifts, to stop nearer its estimate.
+    #[serde(default = "default_success_distance")]
+    pub success_distance_m: f32,
+}
+
+fn default_success_distance() -> f32 {
+    sim::task::measures::SUCCESS_DISTANCE_M
 }
 
 /// One phase of a run. Phases follow each other; each sets how the acting policy is mixed with
@@ -109,6 +118,16 @@ pub struct TrainSection {
     /// The VO of `goal_sensor = "vo"`.
     #[serde(default, skip_serializing_if = "Option::is_none")]
     pub vo: Option<VoSection>,
+    /// DD-PPO's pre-emption of stragglers: with several workers, one cuts its rollout short
+    /// once it has done a quarter of `rollout_steps` and at least this share of all the workers
+    /// have finished theirs (habitat-baselines' `sync_frac`, 0.6). 1.0 never cuts: every
+    /// worker collects its whole rollout. One worker alone never cuts.
+    #[serde(default = "default_sync_frac")]
+    pub sync_frac: f64,
+}
+
+fn default_sync_frac() -> f64 {
+    0.6
 }
 
 #[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
@@ -137,6 +156,17 @@ impl TrainPolicyConfig {
         anyhow::ensure!(
             self.train.rollout_steps >= 1,
             "train.rollout_steps must be at least 1"
+        );
+        anyhow::ensure!(
+            self.env.success_distance_m > 0.0
+                && self.env.success_distance_m <= sim::task::measures::SUCCESS_DISTANCE_M,
+            "env.success_distance_m must be in (0, 0.36], not {}",
+            self.env.success_distance_m
+        );
+        anyhow::ensure!(
+            self.train.sync_frac > 0.0 && self.train.sync_frac <= 1.0,
+            "train.sync_frac must be in (0, 1], not {}",
+            self.train.sync_frac
         );
         anyhow::ensure!(
             self.train.checkpoint_every >= 1,

@@ -6,8 +6,18 @@
 //! The engine is MPI (OpenMPI through the `mpi` crate), behind the cargo feature `mpi` so the
 //! default build needs no system library: `mpirun -np N uvonav finetune ...` on one machine or
 //! across hosts (`--hostfile`). Without the feature, or outside `mpirun`, training runs as one
-//! worker. Not implemented: DD-PPO's pre-emption of stragglers (a worker cutting its rollout
-//! once 60% of the others are done); every worker collects its whole rollout.
+//! worker.
+//!
+//! Stragglers are pre-empted as in DD-PPO: a worker that has collected at least a quarter of its
+//! rollout cuts it short once `sync_frac` (0.6) of all the workers have finished theirs
+//! ([`preempt`]), so one slow worker (a heavy scene, a busy host) does not hold the others at the
+//! all-reduce. Each worker tells the others when its rollout of update `k` is over
+//! ([`Comm::announce_done`]); a worker still collecting counts those messages between steps
+//! ([`Comm::others_done`]) and, after the update, takes in the ones still on their way
+//! ([`Comm::finish_round`]), so no message of one update is counted in the next. The cut
+//! rollout is learnt from as it is (GAE bootstraps from the critic at the cut). With two workers
+//! nobody is ever cut (the other one alone is below 60% of two), which keeps two workers' run
+//! equal to one run over the same data.
 
 use anyhow::Result;
 
@@ -35,6 +45,33 @@ pub trait Comm {
     fn broadcast_from_first(&self, buf: &mut [f32]) -> Result<()>;
     /// The sum of `x` over the workers, on every worker.
     fn sum_u64(&self, x: u64) -> Result<u64>;
+    /// Tells every other worker that this one's rollout of update `round` is over. Does not
+    /// wait for them to be done.
+    fn announce_done(&self, round: u64) -> Result<()>;
+    /// How many other workers have said so far that their rollout of `round` is over (does not
+    /// wait).
+    fn others_done(&self, round: u64) -> Result<usize>;
+    /// Waits until every other worker has said its rollout of `round` is over, and forgets
+    /// `round`. Every worker calls it once per update, after [`announce_done`](Self::announce_done).
+    fn finish_round(&self, round: u64) -> Result<()>;
+}
+
+/// DD-PPO's rule: whether a worker that has collected `done_steps` of a `steps`-step rollout
+/// cuts it now, `others_done` of the other `workers - 1` being finished. It cuts once it has at
+/// least a quarter of its rollout and the finished workers are at least `sync_frac` of all
+/// the workers (habitat-baselines' DD-PPO trainer: `num_done >= sync_frac * world_size` and
+/// `step >= num_steps / 4`).
+pub fn preempt(
+    done_steps: usize,
+    steps: usize,
+    others_done: usize,
+    workers: usize,
+    sync_frac: f64,
+) -> bool {
+    workers > 1
+        && done_steps < steps
+        && 4 * done_steps >= steps
+        && others_done as f64 >= sync_frac * workers as f64
 }
 
 /// One worker alone.
@@ -55,6 +92,15 @@ impl Comm for Single {
     }
     fn sum_u64(&self, x: u64) -> Result<u64> {
         Ok(x)
+    }
+    fn announce_done(&self, _round: u64) -> Result<()> {
+        Ok(())
+    }
+    fn others_done(&self, _round: u64) -> Result<usize> {
+        Ok(0)
+    }
+    fn finish_round(&self, _round: u64) -> Result<()> {
+        Ok(())
     }
 }
 
@@ -95,11 +141,32 @@ mod mpi_comm {
     use mpi::collective::SystemOperation;
     use mpi::topology::SimpleCommunicator;
     use mpi::traits::*;
+    use std::cell::RefCell;
+    use std::collections::HashMap;
+
+    /// The tag of the "my rollout is over" messages (their payload: the update's index).
+    const DONE_TAG: mpi::Tag = 0x5c;
 
     /// MPI's world communicator; MPI is finalised when it drops.
     pub struct Mpi {
         _universe: mpi::environment::Universe,
         world: SimpleCommunicator,
+        /// Per update, how many other workers said their rollout is over.
+        done: RefCell<HashMap<u64, usize>>,
+    }
+
+    impl Mpi {
+        /// Takes in every "rollout over" message already here (does not wait).
+        fn poll(&self) {
+            while let Some((msg, _)) = self
+                .world
+                .any_process()
+                .immediate_matched_probe_with_tag(DONE_TAG)
+            {
+                let (round, _) = msg.matched_receive::<u64>();
+                *self.done.borrow_mut().entry(round).or_default() += 1;
+            }
+        }
     }
 
     impl Mpi {
@@ -110,6 +177,7 @@ mod mpi_comm {
             Ok(Self {
                 _universe: universe,
                 world,
+                done: RefCell::new(HashMap::new()),
             })
         }
     }
@@ -140,6 +208,48 @@ mod mpi_comm {
             self.world
                 .all_reduce_into(&x, &mut out, SystemOperation::sum());
             Ok(out)
+        }
+        fn announce_done(&self, round: u64) -> Result<()> {
+            let me = self.world.rank();
+            mpi::request::scope(|scope| {
+                let mut pending: Vec<_> = (0..self.world.size())
+                    .filter(|&r| r != me)
+                    .map(|r| {
+                        self.world
+                            .process_at_rank(r)
+                            .immediate_send_with_tag(scope, &round, DONE_TAG)
+                    })
+                    .collect();
+                // Take in the others' messages while ours go out: two workers finishing at once
+                // must not wait on each other's sends.
+                while !pending.is_empty() {
+                    pending = pending.into_iter().filter_map(|p| p.test().err()).collect();
+                    self.poll();
+                    if !pending.is_empty() {
+                        std::thread::yield_now();
+                    }
+                }
+            });
+            Ok(())
+        }
+        fn others_done(&self, round: u64) -> Result<usize> {
+            self.poll();
+            Ok(self.done.borrow().get(&round).copied().unwrap_or(0))
+        }
+        fn finish_round(&self, round: u64) -> Result<()> {
+            let others = self.world.size() as usize - 1;
+            loop {
+                self.poll();
+                let n = self.done.borrow().get(&round).copied().unwrap_or(0);
+                if n >= others {
+                    break;
+                }
+                let (msg, _) = self.world.any_process().matched_probe_with_tag(DONE_TAG);
+                let (r, _) = msg.matched_receive::<u64>();
+                *self.done.borrow_mut().entry(r).or_default() += 1;
+            }
+            self.done.borrow_mut().remove(&round);
+            Ok(())
         }
     }
 }
@@ -182,5 +292,28 @@ mod tests {
         c.broadcast_from_first(&mut b).unwrap();
         assert_eq!(b, vec![1.0, -2.5]);
         assert_eq!((c.rank(), c.size(), c.sum_u64(7).unwrap()), (0, 1, 7));
+        c.announce_done(3).unwrap();
+        assert_eq!(c.others_done(3).unwrap(), 0);
+        c.finish_round(3).unwrap();
+    }
+
+    #[test]
+    fn stragglers_are_cut_after_a_quarter_once_sixty_percent_are_done() {
+        // 128-step rollouts, sync_frac 0.6.
+        let cut = |done, others, workers| preempt(done, 128, others, workers, 0.6);
+        // Two workers: the other one alone is half of two, never enough.
+        assert!(!cut(100, 1, 2));
+        // Three workers: both others done (2 >= 1.8) cuts, one (1 < 1.8) does not.
+        assert!(cut(32, 2, 3));
+        assert!(!cut(100, 1, 3));
+        // Not before a quarter of the rollout (32 of 128).
+        assert!(!cut(31, 2, 3));
+        // Five workers: three of the other four done is 60%.
+        assert!(cut(64, 3, 5) && !cut(64, 2, 5));
+        // A full rollout is not cut; one worker alone never is; sync_frac 1.0 never cuts (the
+        // others are at most workers - 1).
+        assert!(!cut(128, 2, 3));
+        assert!(!preempt(64, 128, 0, 1, 0.6));
+        assert!(!preempt(64, 128, 4, 5, 1.0));
     }
 }

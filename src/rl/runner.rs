@@ -130,6 +130,7 @@ pub fn train_with(cfg: &TrainPolicyConfig, out: &Path, comm: &dyn Comm) -> Resul
     camera.hfov_deg = cfg.env.hfov_deg;
     let env_config = EnvConfig {
         camera: camera.clone(),
+        success_distance_m: cfg.env.success_distance_m,
         ..EnvConfig::default()
     };
     // Frames the initial weights had already seen (their run's `policy.json`, when beside them).
@@ -222,6 +223,13 @@ pub fn train_with(cfg: &TrainPolicyConfig, out: &Path, comm: &dyn Comm) -> Resul
     }
     csv.flush()?;
 
+    if cfg.env.success_distance_m != sim::task::measures::SUCCESS_DISTANCE_M && rank == 0 {
+        eprintln!(
+            "train-policy: success needs a stop within {} m in training (evaluation: {} m)",
+            cfg.env.success_distance_m,
+            sim::task::measures::SUCCESS_DISTANCE_M
+        );
+    }
     let (n, t_len) = (cfg.train.envs, cfg.train.rollout_steps);
     let px = camera.width * camera.height;
     // Environments restart with fresh episodes on resume, drawn from a seed of the update.
@@ -266,6 +274,8 @@ pub fn train_with(cfg: &TrainPolicyConfig, out: &Path, comm: &dyn Comm) -> Resul
     let run_start = Instant::now();
     let elapsed0 = state.elapsed_s;
     let mut window_start = (Instant::now(), state.frames);
+    // This worker's rollouts pre-empted in this process's life.
+    let (mut cut_rollouts, updates0) = (0u64, state.updates);
     while state.frames < total {
         let (phase, into) = cfg.phase_at(state.frames);
         let share = lerp(phase.expert_share_start, phase.expert_share_end, into);
@@ -374,7 +384,22 @@ pub fn train_with(cfg: &TrainPolicyConfig, out: &Path, comm: &dyn Comm) -> Resul
                 }
             }
             storage.len += 1;
+            // DD-PPO: a straggler cuts its rollout once enough of the others are done.
+            if workers > 1
+                && super::dist::preempt(
+                    storage.len,
+                    t_len,
+                    comm.others_done(state.updates)?,
+                    workers,
+                    cfg.train.sync_frac,
+                )
+            {
+                break;
+            }
         }
+        comm.announce_done(state.updates)?;
+        let len = storage.len;
+        cut_rollouts += (len < t_len) as u64;
         // The bootstrap: the critic's value of the observation after the rollout (the state
         // of environments that just restarted is reset inside the forward).
         let all: Vec<usize> = (0..n).collect();
@@ -382,17 +407,17 @@ pub fn train_with(cfg: &TrainPolicyConfig, out: &Path, comm: &dyn Comm) -> Resul
         let keep = Tensor::from_vec(keep, (n, 1), &dev)?;
         let masked = rec.map(|t| t.broadcast_mul(&keep))?;
         let last = step_values(&net, &envs, sensor, &all, &masked, &dev)?;
-        let values: Vec<Vec<f32>> = (0..t_len)
+        let values: Vec<Vec<f32>> = (0..len)
             .map(|t| storage.values[t * n..(t + 1) * n].to_vec())
             .collect();
         let (advantages, returns) = gae(
             &Rollout {
-                rewards: &storage.rewards,
+                rewards: &storage.rewards[..len],
                 values: &values,
                 last_values: &last,
-                terminated: &storage.terminated,
-                truncated: &storage.truncated,
-                truncated_values: &storage.truncated_values,
+                terminated: &storage.terminated[..len],
+                truncated: &storage.truncated[..len],
+                truncated_values: &storage.truncated_values[..len],
             },
             cfg.train.gamma,
             cfg.train.gae_lambda,
@@ -418,17 +443,22 @@ pub fn train_with(cfg: &TrainPolicyConfig, out: &Path, comm: &dyn Comm) -> Resul
                 Some(b) if b.capacity() == (rc.capacity_frames / (n * t_len)).max(1) => b,
                 _ => {
                     let b = Replay::new(rc.capacity_frames, n * t_len);
-                    eprintln!(
+                    if rank == 0 {
+                        eprintln!(
                         "train-policy: phase '{}' keeps up to {} rollouts ({} frames, {:.1} GB) for imitation",
                         phase.name,
                         b.capacity(),
                         b.capacity() * n * t_len,
                         (b.capacity() * n * t_len * px * 2) as f64 / 1e9
                     );
+                    }
                     replay.insert(b)
                 }
             };
-            buffer.push(&storage);
+            // The replay keeps whole rollouts only (a pre-empted one is not kept).
+            if len == t_len {
+                buffer.push(&storage);
+            }
             let imitation_only = super::update::UpdateConfig {
                 epochs: 1,
                 ppo_weight: 0.0,
@@ -440,7 +470,13 @@ pub fn train_with(cfg: &TrainPolicyConfig, out: &Path, comm: &dyn Comm) -> Resul
                 advantages: vec![vec![0.0; n]; t_len],
                 returns: vec![vec![0.0; n]; t_len],
             };
-            for _ in 0..rc.rollouts_per_update {
+            // Every worker draws as many (each draw is an all-reduced update), none from an
+            // empty replay.
+            let draws = match comm.sum_u64(buffer.is_empty() as u64)? {
+                0 => rc.rollouts_per_update,
+                _ => 0,
+            };
+            for _ in 0..draws {
                 buffer.draw_into(&mut rng, &mut replayed);
                 update_dist(
                     &net,
@@ -456,8 +492,9 @@ pub fn train_with(cfg: &TrainPolicyConfig, out: &Path, comm: &dyn Comm) -> Resul
             }
         }
         let times = (rollout_s, update_t0.elapsed().as_secs_f64());
+        comm.finish_round(state.updates)?;
+        state.frames += comm.sum_u64((n * len) as u64)?;
         state.updates += 1;
-        state.frames += (n * t_len * workers) as u64;
         let (w0, f0) = window_start;
         let fps = (state.frames - f0) as f64 / w0.elapsed().as_secs_f64().max(1e-9);
         window_start = (Instant::now(), state.frames);
@@ -507,8 +544,14 @@ pub fn train_with(cfg: &TrainPolicyConfig, out: &Path, comm: &dyn Comm) -> Resul
     progress.finish(state.frames as usize);
     if workers > 1 {
         super::dist::check_workers_agree(&vm, comm)?;
+        let cut = comm.sum_u64(cut_rollouts)?;
         if rank == 0 {
             eprintln!("train-policy: the {workers} workers' weights agree");
+            eprintln!(
+                "train-policy: {cut} of {} rollouts cut short by DD-PPO's pre-emption (sync_frac {})",
+                (state.updates - updates0) * workers as u64,
+                cfg.train.sync_frac
+            );
         }
     }
     std::fs::copy(

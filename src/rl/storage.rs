@@ -7,8 +7,10 @@ use crate::policy::RecurrentState;
 use candle_core::{Device, Result, Tensor};
 
 /// One rollout. Images are the policy's own depth input (already normalised), `pixels` floats
-/// each.
+/// each. A rollout may end before `steps` (DD-PPO's pre-emption of a straggler, `rl::dist`):
+/// the update then reads its first `len` steps.
 pub struct RolloutStorage {
+    /// The steps it has room for.
     pub steps: usize,
     pub envs: usize,
     pub pixels: usize,
@@ -100,18 +102,20 @@ impl RolloutStorage {
         }
     }
 
-    /// Whether episode ends of step t (a Stop or a time-limit cut), `[t][env]`.
+    /// Whether episode ends of step t (a Stop or a time-limit cut), `[t][env]`, for the `len`
+    /// steps recorded.
     pub fn dones(&self) -> Vec<Vec<bool>> {
-        self.terminated
+        self.terminated[..self.len]
             .iter()
-            .zip(&self.truncated)
+            .zip(&self.truncated[..self.len])
             .map(|(a, b)| a.iter().zip(b).map(|(x, y)| *x || *y).collect())
             .collect()
     }
 
-    /// Rows `t * N + env` of the environments `envs`, in `t * envs.len() + k` order.
+    /// Rows `t * N + env` of the environments `envs` over the `len` steps recorded, in
+    /// `t * envs.len() + k` order.
     fn rows(&self, envs: &[usize]) -> Vec<usize> {
-        (0..self.steps)
+        (0..self.len)
             .flat_map(|t| envs.iter().map(move |&e| t * self.envs + e))
             .collect()
     }
@@ -144,7 +148,7 @@ impl RolloutStorage {
             .iter()
             .flat_map(|row| envs.iter().map(move |&e| row[e]))
             .collect();
-        Tensor::from_vec(out, self.steps * envs.len(), dev)
+        Tensor::from_vec(out, grid.len() * envs.len(), dev)
     }
 
     /// The start state of the environments `envs` only.

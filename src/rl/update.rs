@@ -112,8 +112,15 @@ pub fn update_dist(
     dev: &Device,
     comm: &dyn Comm,
 ) -> Result<UpdateStats> {
-    let t_len = rollout.steps;
-    anyhow::ensure!(rollout.len == t_len, "the rollout is not full");
+    // A straggler's rollout may have been cut short (`rl::dist::preempt`): learn from what it
+    // recorded.
+    let t_len = rollout.len;
+    anyhow::ensure!(t_len > 0, "the rollout is empty");
+    anyhow::ensure!(
+        targets.advantages.len() == t_len && targets.returns.len() == t_len,
+        "targets for {} steps, the rollout has {t_len}",
+        targets.advantages.len()
+    );
     let dones = rollout.dones();
     let (h, w) = (net.cfg.depth_height, net.cfg.depth_width);
     let k = PpoCoefficients {

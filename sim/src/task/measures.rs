@@ -65,6 +65,9 @@ impl MeanMetrics {
 #[derive(Clone, Debug)]
 pub struct EpisodeMeasures {
     d0_m: f32,
+    /// Success needs `stop` strictly closer than this ([`SUCCESS_DISTANCE_M`] unless a training
+    /// run asks for a tighter one).
+    success_distance_m: f32,
     prev_pos: Vec3,
     distance_m: f32,
     path_length_m: f32,
@@ -78,6 +81,7 @@ impl EpisodeMeasures {
     pub fn new(d0_geodesic_m: f32, start_pos: Vec3) -> Self {
         Self {
             d0_m: d0_geodesic_m,
+            success_distance_m: SUCCESS_DISTANCE_M,
             prev_pos: start_pos,
             distance_m: d0_geodesic_m,
             path_length_m: 0.0,
@@ -85,6 +89,15 @@ impl EpisodeMeasures {
             stopped: false,
             success: false,
         }
+    }
+
+    /// The same measures with success (and its reward) needing a stop closer than `d` m.
+    /// Evaluation keeps [`SUCCESS_DISTANCE_M`]; a training run may ask for a tighter radius so
+    /// that an agent whose goal estimate drifts learns to stop nearer its estimate (habitat's
+    /// first PointNav task used 0.2 m).
+    pub fn with_success_distance(mut self, d: f32) -> Self {
+        self.success_distance_m = d;
+        self
     }
 
     /// Records one action that left the agent's feet at `pos`, `geodesic_now_m` from the goal, and
@@ -106,7 +119,7 @@ impl EpisodeMeasures {
         };
         self.distance_m = geodesic_now_m;
         self.stopped = called_stop;
-        self.success = called_stop && geodesic_now_m < SUCCESS_DISTANCE_M;
+        self.success = called_stop && geodesic_now_m < self.success_distance_m;
         SLACK_REWARD + progress_m + if self.success { SUCCESS_REWARD } else { 0.0 }
     }
 
@@ -220,6 +233,20 @@ mod tests {
         // A later step is ignored.
         assert_eq!(m.step(Vec3::new(9.0, 0.0, 9.0), 9.0, false), 0.0);
         assert_eq!(m.metrics(), x);
+    }
+
+    #[test]
+    fn a_tighter_success_distance_fails_a_stop_the_standard_one_counts() {
+        let run = |m: EpisodeMeasures| {
+            let mut m = m;
+            let r = m.step(Vec3::new(0.0, 0.0, -3.7), 0.3, true);
+            (m.metrics().success, r)
+        };
+        let (ok, r_ok) = run(EpisodeMeasures::new(4.0, Vec3::ZERO));
+        let (tight, r_tight) =
+            run(EpisodeMeasures::new(4.0, Vec3::ZERO).with_success_distance(0.2));
+        assert!(ok && !tight);
+        assert!((r_ok - r_tight - SUCCESS_REWARD).abs() < 1e-6);
     }
 
     #[test]

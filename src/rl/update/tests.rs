@@ -186,6 +186,15 @@ impl Comm for Threads {
     fn sum_u64(&self, _x: u64) -> Result<u64> {
         unimplemented!("not used here")
     }
+    fn announce_done(&self, _round: u64) -> Result<()> {
+        unimplemented!("not used here")
+    }
+    fn others_done(&self, _round: u64) -> Result<usize> {
+        unimplemented!("not used here")
+    }
+    fn finish_round(&self, _round: u64) -> Result<()> {
+        unimplemented!("not used here")
+    }
 }
 
 fn params(vm: &VarMap) -> Vec<f32> {
@@ -356,4 +365,87 @@ fn the_gradient_norm_clip_scales_to_the_limit() {
     assert!(before > 0.25);
     let after = opt.clip_grad_norm(&mut g, 1e9).unwrap();
     assert!((after - 0.25).abs() < 1e-4, "norm after the clip {after}");
+}
+
+/// A rollout cut short (DD-PPO's pre-emption: `len` < `steps`) is learnt from as the rollout of
+/// its first `len` steps: the update equals one over a storage of exactly those steps.
+#[test]
+fn a_cut_rollout_updates_as_its_first_steps() {
+    let cfg = UpdateConfig {
+        epochs: 2,
+        minibatches: 2,
+        imitation_weight: 0.5,
+        ..UpdateConfig::default()
+    };
+    let (_, probe) = tiny_net();
+    let (full, tg) = rollout(&probe);
+    let cut_at = 4;
+    let mut cut = rollout(&probe).0;
+    cut.len = cut_at;
+    let mut short = RolloutStorage::new(cut_at, full.envs, full.pixels);
+    short.begin(full.start_state.clone().unwrap(), full.done_before.clone());
+    let (n, px) = (full.envs, full.pixels);
+    let rows = cut_at * n;
+    short.depth.copy_from_slice(&full.depth[..rows * px]);
+    short.goal.copy_from_slice(&full.goal[..rows * 3]);
+    short.prev_action.copy_from_slice(&full.prev_action[..rows]);
+    short.actions.copy_from_slice(&full.actions[..rows]);
+    short.log_probs.copy_from_slice(&full.log_probs[..rows]);
+    short.values.copy_from_slice(&full.values[..rows]);
+    short.expert.copy_from_slice(&full.expert[..rows]);
+    for t in 0..cut_at {
+        short.terminated[t].clone_from(&full.terminated[t]);
+        short.truncated[t].clone_from(&full.truncated[t]);
+    }
+    short.len = cut_at;
+    // Targets that differ per step, so a misaligned row would show.
+    let grid = |k: f32| -> Vec<Vec<f32>> {
+        (0..cut_at)
+            .map(|t| (0..n).map(|e| k * (t as f32 - e as f32 * 0.5)).collect())
+            .collect()
+    };
+    let tg_short = Targets {
+        advantages: grid(0.3),
+        returns: grid(-0.2),
+    };
+    drop(tg);
+    let run = |st: &RolloutStorage| {
+        let (vm, net) = tiny_net();
+        let mut opt = adam(&vm);
+        let s = update(
+            &net,
+            &mut opt,
+            1e-2,
+            &cfg,
+            st,
+            &tg_short,
+            &mut Rng::new(4),
+            &Device::Cpu,
+        )
+        .unwrap();
+        (params(&vm), s.samples)
+    };
+    let (a, na) = run(&cut);
+    let (b, nb) = run(&short);
+    assert_eq!(na, 2 * cut_at * n, "two epochs over the cut rollout's rows");
+    assert_eq!(na, nb);
+    assert_eq!(a, b, "the cut rollout and its first steps update alike");
+    assert_ne!(a, params(&tiny_net().0), "the update moved the weights");
+    // Targets of the full length do not fit a cut rollout.
+    let (vm, net) = tiny_net();
+    let full_tg = Targets {
+        advantages: vec![vec![0.0; n]; full.steps],
+        returns: vec![vec![0.0; n]; full.steps],
+    };
+    assert!(update(
+        &net,
+        &mut adam(&vm),
+        1e-2,
+        &cfg,
+        &cut,
+        &full_tg,
+        &mut Rng::new(4),
+        &Device::Cpu
+    )
+    .is_err());
 }
