@@ -89,7 +89,7 @@ pub struct Args {
     /// Top-down pictures of the first K episodes.
     #[arg(long, default_value_t = 0)]
     pictures: usize,
-    /// Output folder (default: out/eval/<split>-<agent>[-<noise>]).
+    /// Output folder (default: out/eval/<split>-<agent>[-<noise>][-deterministic]).
     #[arg(long)]
     out: Option<PathBuf>,
 }
@@ -213,9 +213,14 @@ pub fn run(a: Args) -> Result<()> {
     };
     let out = a.out.clone().unwrap_or_else(|| {
         PathBuf::from(format!(
-            "out/eval/{label}-{}{}",
+            "out/eval/{label}-{}{}{}",
             agent.name(),
-            noise_tag.replace([',', '='], "-")
+            noise_tag.replace([',', '='], "-"),
+            if a.deterministic {
+                "-deterministic"
+            } else {
+                ""
+            }
         ))
     });
     let env_config = EnvConfig {
