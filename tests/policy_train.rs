@@ -272,6 +272,23 @@ freeze_visual = true
     assert!(stdout.starts_with("eval val gps-free: SR "), "{stdout}");
 }
 
+/// `mpirun -np N uvonav train-policy --config CFG --out RUN` (as root, oversubscribed: CI and
+/// sessions run as root on 2 cores).
+#[cfg(feature = "mpi")]
+fn mpirun_train(workers: usize, cfg: &Path, run: &Path) -> std::process::Output {
+    Command::new("mpirun")
+        .env("OMPI_ALLOW_RUN_AS_ROOT", "1")
+        .env("OMPI_ALLOW_RUN_AS_ROOT_CONFIRM", "1")
+        .args(["--oversubscribe", "-np", &workers.to_string()])
+        .arg(env!("CARGO_BIN_EXE_uvonav"))
+        .args(["--quiet", "train-policy", "--config"])
+        .arg(cfg)
+        .arg("--out")
+        .arg(run)
+        .output()
+        .expect("mpirun (apt-get install openmpi-bin libopenmpi-dev)")
+}
+
 /// DD-PPO over MPI (built with `--features mpi`; needs OpenMPI's `mpirun`): two workers on this
 /// machine train the tiny config, their gradients all-reduced, and end with the same weights
 /// (the runner checks and says so); frames count both workers'. That the averaged update equals
@@ -283,17 +300,7 @@ fn two_mpi_workers_train_one_policy() {
     let cfg = tmp.path().join("tiny.toml");
     std::fs::write(&cfg, TINY).unwrap();
     let run = tmp.path().join("run");
-    let out = Command::new("mpirun")
-        .env("OMPI_ALLOW_RUN_AS_ROOT", "1")
-        .env("OMPI_ALLOW_RUN_AS_ROOT_CONFIRM", "1")
-        .args(["--oversubscribe", "-np", "2"])
-        .arg(env!("CARGO_BIN_EXE_uvonav"))
-        .args(["--quiet", "train-policy", "--config"])
-        .arg(&cfg)
-        .arg("--out")
-        .arg(&run)
-        .output()
-        .expect("mpirun (apt-get install openmpi-bin libopenmpi-dev)");
+    let out = mpirun_train(2, &cfg, &run);
     let (stdout, stderr) = (
         String::from_utf8_lossy(&out.stdout),
         String::from_utf8_lossy(&out.stderr),
@@ -377,17 +384,7 @@ fn three_mpi_workers_preempt_stragglers_and_agree() {
     let cfg = tmp.path().join("tiny.toml");
     std::fs::write(&cfg, TINY).unwrap();
     let run = tmp.path().join("run");
-    let out = Command::new("mpirun")
-        .env("OMPI_ALLOW_RUN_AS_ROOT", "1")
-        .env("OMPI_ALLOW_RUN_AS_ROOT_CONFIRM", "1")
-        .args(["--oversubscribe", "-np", "3"])
-        .arg(env!("CARGO_BIN_EXE_uvonav"))
-        .args(["--quiet", "train-policy", "--config"])
-        .arg(&cfg)
-        .arg("--out")
-        .arg(&run)
-        .output()
-        .expect("mpirun (apt-get install openmpi-bin libopenmpi-dev)");
+    let out = mpirun_train(3, &cfg, &run);
     let (stdout, stderr) = (
         String::from_utf8_lossy(&out.stdout),
         String::from_utf8_lossy(&out.stderr),
