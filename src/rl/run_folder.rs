@@ -2,11 +2,13 @@
 //! committed progress, written after the checkpoint files it names), the checkpoints,
 //! `train.csv` (one row per update) and `curves.png`.
 
+use super::update::UpdateStats;
 use crate::policy::config::TrainPolicyConfig;
 use crate::vo::optim::Optimizer;
 use anyhow::{bail, Context, Result};
 use candle_nn::VarMap;
 use serde::{Deserialize, Serialize};
+use std::collections::VecDeque;
 use std::path::{Path, PathBuf};
 
 /// The committed progress of a run (`state.json`, written after the checkpoint files).
@@ -182,4 +184,62 @@ pub fn plot_curves(rows: &[Row], window: usize, path: &Path) -> Result<()> {
     }
     out.save(path)
         .with_context(|| format!("writing {}", path.display()))
+}
+
+/// What one finished training episode scored.
+#[derive(Clone, Copy)]
+pub(crate) struct Finished {
+    pub reward: f32,
+    pub success: bool,
+    pub spl: f32,
+    pub soft_spl: f32,
+    pub distance: f32,
+}
+
+#[allow(clippy::too_many_arguments)]
+/// One `train.csv` row (the columns of [`CSV_HEADER`]): the update's progress, the means of the
+/// finished episodes in `fin`, the update's statistics and its timings.
+pub(crate) fn row_line(
+    s: &TrainState,
+    phase: &str,
+    share: f64,
+    lr: f64,
+    fin: &VecDeque<Finished>,
+    st: &UpdateStats,
+    fps: f64,
+    (rollout_s, update_s): (f64, f64),
+) -> String {
+    let k = fin.len().max(1) as f32;
+    let mean = |f: &dyn Fn(&Finished) -> f32| {
+        if fin.is_empty() {
+            f32::NAN
+        } else {
+            fin.iter().map(f).sum::<f32>() / k
+        }
+    };
+    format!(
+        "{},{},{},{},{:.4},{:.3e},{:.4},{:.4},{:.4},{:.4},{:.4},{:.5},{:.5},{:.5},{:.5},{:.4},{:.4},{:.1},{:.3},{:.3},{:.4},{:.4}",
+        s.updates,
+        s.frames,
+        s.episodes,
+        phase,
+        share,
+        lr,
+        mean(&|f| f.reward),
+        mean(&|f| f.success as u8 as f32),
+        mean(&|f| f.spl),
+        mean(&|f| f.soft_spl),
+        mean(&|f| f.distance),
+        st.policy_loss,
+        st.value_loss,
+        st.entropy,
+        st.imitation_loss,
+        st.expert_agreement,
+        st.grad_norm,
+        fps,
+        rollout_s,
+        update_s,
+        st.place_ce,
+        st.head_ce
+    )
 }

@@ -11,9 +11,11 @@ use super::dist::Comm;
 use super::envs::{aim_rows, aim_tensors, observe, step_values, vo_yaw, Envs};
 use super::gae::{gae, Rollout};
 use super::replay::Replay;
-use super::run_folder::{plot_curves, read_rows, Folder, Row, TrainState, CSV_HEADER};
+use super::run_folder::{
+    plot_curves, read_rows, row_line, Finished, Folder, Row, TrainState, CSV_HEADER,
+};
 use super::storage::RolloutStorage;
-use super::update::{update_dist, Targets, UpdateStats};
+use super::update::{update_dist, Targets};
 use crate::eval::drift::goal_point;
 use crate::eval::episodes::{split_episodes, EpisodeSet};
 use crate::nn::init::SeededVarMap;
@@ -42,16 +44,6 @@ use std::time::Instant;
 
 /// Episodes the logged means run over (habitat-baselines' window of 50 per worker, about).
 const WINDOW: usize = 100;
-
-/// What one finished training episode scored.
-#[derive(Clone, Copy)]
-struct Finished {
-    reward: f32,
-    success: bool,
-    spl: f32,
-    soft_spl: f32,
-    distance: f32,
-}
 
 fn lerp(a: f64, b: f64, t: f64) -> f64 {
     a + (b - a) * t
@@ -566,50 +558,4 @@ fn log_prob(logits: &[f32], a: u32) -> f32 {
     let m = logits.iter().cloned().fold(f32::MIN, f32::max);
     let z: f32 = logits.iter().map(|&l| (l - m).exp()).sum();
     logits[a as usize] - m - z.ln()
-}
-
-#[allow(clippy::too_many_arguments)]
-fn row_line(
-    s: &TrainState,
-    phase: &str,
-    share: f64,
-    lr: f64,
-    fin: &VecDeque<Finished>,
-    st: &UpdateStats,
-    fps: f64,
-    (rollout_s, update_s): (f64, f64),
-) -> String {
-    let k = fin.len().max(1) as f32;
-    let mean = |f: &dyn Fn(&Finished) -> f32| {
-        if fin.is_empty() {
-            f32::NAN
-        } else {
-            fin.iter().map(f).sum::<f32>() / k
-        }
-    };
-    format!(
-        "{},{},{},{},{:.4},{:.3e},{:.4},{:.4},{:.4},{:.4},{:.4},{:.5},{:.5},{:.5},{:.5},{:.4},{:.4},{:.1},{:.3},{:.3},{:.4},{:.4}",
-        s.updates,
-        s.frames,
-        s.episodes,
-        phase,
-        share,
-        lr,
-        mean(&|f| f.reward),
-        mean(&|f| f.success as u8 as f32),
-        mean(&|f| f.spl),
-        mean(&|f| f.soft_spl),
-        mean(&|f| f.distance),
-        st.policy_loss,
-        st.value_loss,
-        st.entropy,
-        st.imitation_loss,
-        st.expert_agreement,
-        st.grad_norm,
-        fps,
-        rollout_s,
-        update_s,
-        st.place_ce,
-        st.head_ce
-    )
 }
