@@ -211,7 +211,7 @@ impl Agent for PolicyAgent {
             }
         };
         for (i, o) in obs.iter().enumerate() {
-            normalise_depth(o.depth_m, &mut depth[i * px..(i + 1) * px]);
+            normalise_depth(o.depth_m, cam.width, &mut depth[i * px..(i + 1) * px]);
             goal[i * 3..i * 3 + 3].copy_from_slice(&goal_features(polar[i]));
             prev[i] = action_id(o.proprio.prev_action);
         }

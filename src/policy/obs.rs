@@ -1,5 +1,6 @@
 //! What the policy's inputs are made of: depth normalised as habitat does (clipped to
-//! [0, `MAX_DEPTH_M`], divided by it), the goal as [rho, cos phi, sin phi], the previous action.
+//! [0, `MAX_DEPTH_M`], divided by it) after its holes are filled, the goal as
+//! [rho, cos phi, sin phi], the previous action.
 
 use super::net::NO_ACTION;
 use candle_core::{Device, Result, Tensor};
@@ -8,11 +9,17 @@ use sim::agent::Action;
 /// habitat's depth sensor range for PointNav (`max_depth` 10 m, `normalize_depth`).
 pub const MAX_DEPTH_M: f32 = 10.0;
 
-/// Writes the normalised depth of one frame into `out` (same length).
-pub fn normalise_depth(depth_m: &[f32], out: &mut [f32]) {
-    for (o, &d) in out.iter_mut().zip(depth_m) {
-        *o = if d.is_finite() {
-            d.clamp(0.0, MAX_DEPTH_M) / MAX_DEPTH_M
+/// Writes the normalised depth of one frame, `width` pixels a row, into `out` (same length).
+/// Holes (no reading: 0, as a depth camera and the Redwood noise model report it) first take
+/// the nearest reading on their row (`sim::noise::sensor::fill_depth_holes`), so a missing
+/// reading never looks like a wall at 0 m; a rendered frame has none, and is only normalised.
+pub fn normalise_depth(depth_m: &[f32], width: usize, out: &mut [f32]) {
+    out.copy_from_slice(depth_m);
+    let height = depth_m.len() / width.max(1);
+    sim::noise::sensor::fill_depth_holes(out, width, height);
+    for o in out.iter_mut() {
+        *o = if o.is_finite() {
+            o.clamp(0.0, MAX_DEPTH_M) / MAX_DEPTH_M
         } else {
             0.0
         };
@@ -109,8 +116,11 @@ mod tests {
         assert_eq!(choose(&logits, false, 0.9).0, 3);
         let (_, lp) = choose(&logits, false, 0.5);
         assert!((lp - 0.6f32.ln()).abs() < 1e-4);
-        let mut d = vec![0.0; 3];
-        normalise_depth(&[-1.0, 5.0, 20.0], &mut d);
-        assert_eq!(d, vec![0.0, 0.5, 1.0]);
+        let mut d = vec![0.0; 4];
+        normalise_depth(&[2.0, 5.0, 20.0, 7.5], 4, &mut d);
+        assert_eq!(d, vec![0.2, 0.5, 1.0, 0.75]);
+        // A hole takes its row's nearest reading; a row of holes copies its neighbour.
+        normalise_depth(&[-1.0, 5.0, 0.0, 0.0], 2, &mut d);
+        assert_eq!(d, vec![0.5, 0.5, 0.5, 0.5]);
     }
 }

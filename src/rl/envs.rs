@@ -166,6 +166,7 @@ pub(super) fn observe(
         let e = &envs.batch.envs[i];
         normalise_depth(
             &envs.batch.depth_m[i * px..(i + 1) * px],
+            envs.config.camera.width,
             &mut depth[k * px..(k + 1) * px],
         );
         goal[k * 3..k * 3 + 3].copy_from_slice(&goal_of(sensor, envs, i));

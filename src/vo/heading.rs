@@ -47,6 +47,22 @@ pub struct HeadingConfig {
     pub min_support: f32,
     /// A measurement further than this (radians) from the VO's predicted yaw is ignored.
     pub gate_rad: f32,
+    /// The normals are central differences over this many pixels each side at an image 64
+    /// pixels wide (the VO camera's), scaled with the width (at least one). One pixel is
+    /// exact on rendered depth but reads a noisy sensor's quantisation steps as tilted
+    /// surfaces: with Redwood depth noise, the expert-driven drift of the first 30 val episodes
+    /// (`eval-vo --episodes val --limit 30 --noise redwood`) ends within 0.36 m on 53% at one
+    /// pixel, 70% at two, 77% at three, 67% at four and five; on clean depth three pixels
+    /// leave it as it was (mean final error 0.067 m against 0.066 m, 100% within 0.36 m).
+    /// Unscaled, three pixels at 32 px lose the walls of a small room's views.
+    pub normal_step_px: usize,
+}
+
+impl HeadingConfig {
+    /// The normals' half-stencil (pixels) at an image `width` pixels wide.
+    pub fn normal_step_at(&self, width: usize) -> usize {
+        ((self.normal_step_px as f32 * width as f32 / 64.0).round() as usize).max(1)
+    }
 }
 
 impl Default for HeadingConfig {
@@ -57,6 +73,7 @@ impl Default for HeadingConfig {
             inlier_rad: 2f32.to_radians(),
             min_support: 0.05,
             gate_rad: 0.5,
+            normal_step_px: 3,
         }
     }
 }
@@ -70,7 +87,8 @@ pub fn wrap_quarter(a: f32) -> f32 {
 const BINS: usize = 90;
 
 /// The walls' direction in a z-depth image (metres, row-major, `width x height`, pinhole
-/// `intr`), or None when too few pixels agree on one.
+/// `intr`; 0 = no reading), or None when too few pixels agree on one (or the image is
+/// narrower than the normals' stencil).
 pub fn wall_direction(
     depth_m: &[f32],
     width: usize,
@@ -79,9 +97,6 @@ pub fn wall_direction(
     cfg: &HeadingConfig,
 ) -> Option<WallDirection> {
     assert_eq!(depth_m.len(), width * height, "depth image size");
-    if width < 3 || height < 3 {
-        return None;
-    }
     let valid = |d: f32| d.is_finite() && d >= cfg.min_depth_m;
     let point = |i: usize, j: usize| {
         let d = depth_m[j * width + i];
@@ -90,14 +105,18 @@ pub fn wall_direction(
     // Fourfold angles of the vertical surfaces' normals (the fourfold angle makes the four
     // directions of a right-angled pair of walls one).
     let mut votes: Vec<f32> = Vec::with_capacity(width * height / 2);
-    for j in 1..height - 1 {
-        for i in 1..width - 1 {
+    let st = cfg.normal_step_at(width);
+    if width < 2 * st + 1 || height < 2 * st + 1 {
+        return None;
+    }
+    for j in st..height - st {
+        for i in st..width - st {
             let ds = [
                 depth_m[j * width + i],
-                depth_m[j * width + i - 1],
-                depth_m[j * width + i + 1],
-                depth_m[(j - 1) * width + i],
-                depth_m[(j + 1) * width + i],
+                depth_m[j * width + i - st],
+                depth_m[j * width + i + st],
+                depth_m[(j - st) * width + i],
+                depth_m[(j + st) * width + i],
             ];
             if !ds.iter().all(|&d| valid(d)) {
                 continue;
@@ -106,8 +125,8 @@ pub fn wall_direction(
             if ds[1..].iter().any(|&d| (d - ds[0]).abs() > 0.1 * ds[0]) {
                 continue;
             }
-            let du = point(i + 1, j) - point(i - 1, j);
-            let dv = point(i, j + 1) - point(i, j - 1);
+            let du = point(i + st, j) - point(i - st, j);
+            let dv = point(i, j + st) - point(i, j - st);
             let n = du.cross(dv);
             let len = n.length();
             if len <= 0.0 || (n.y / len).abs() > cfg.max_vertical {
@@ -274,6 +293,44 @@ mod tests {
             );
             assert!(wall.support > 0.5, "{wall:?}");
         }
+    }
+
+    /// Mean absolute wall-direction error (radians) over box-room views corrupted by Redwood
+    /// depth noise (the shipped table), normals `step` pixels each side.
+    fn redwood_wall_error(step: usize) -> f32 {
+        let path = std::path::Path::new(env!("CARGO_MANIFEST_DIR"))
+            .join("assets/noise/redwood-depth-dist-model.npy");
+        let model = sim::noise::sensor::RedwoodModel::load(&path).expect("the shipped table");
+        let (w, h) = (64, 64);
+        let intr = Intrinsics::from_hfov(w, h, 70.0);
+        let cfg = HeadingConfig {
+            normal_step_px: step,
+            ..Default::default()
+        };
+        let mut rng = sim::rng::Rng::new(5);
+        let mut errs = vec![];
+        for k in 0..24 {
+            let psi = -1.5 + 0.13 * k as f32;
+            let (x, z) = (-1.0 + 0.1 * k as f32, -2.0 + 0.12 * k as f32);
+            let clean = box_depth(psi, x, z, w, h, intr);
+            let noisy = model.apply(&clean, w, h, 1.0, &mut rng);
+            let wall = wall_direction(&noisy, w, h, intr, &cfg).expect("walls in view");
+            errs.push(wrap_quarter(wall.angle + psi).abs());
+        }
+        errs.iter().sum::<f32>() / errs.len() as f32
+    }
+
+    #[test]
+    fn wider_normals_read_the_walls_through_redwood_depth_noise() {
+        // 24 views: 0.066 rad at one pixel, 0.030 at the default three.
+        let one = redwood_wall_error(1);
+        let default = redwood_wall_error(HeadingConfig::default().normal_step_at(64));
+        assert!(default < 0.04, "default {default}");
+        assert!(
+            default < 0.6 * one,
+            "default {default} against one pixel {one}"
+        );
+        // And on clean depth the wider stencil stays exact (see the box-room test above).
     }
 
     #[test]

@@ -150,10 +150,18 @@ impl Odometry {
         }
     }
 
-    /// The cue image of one frame of [`camera`](Self::camera)'s size.
+    /// The cue image of one frame of [`camera`](Self::camera)'s size. Depth holes (0: no
+    /// reading) first take their row's nearest reading (`sim::noise::sensor::fill_depth_holes`;
+    /// a rendered frame has none): the network never met holes in training, and read as 0 m
+    /// they wreck the step. With Redwood depth noise (whose invalid border is about a tenth of
+    /// the image), the expert-driven drift of the first 30 val episodes fell from 2.18 m mean
+    /// final error (0% within 0.36 m) to 0.41 m (53%) with the fill alone. The walls' heading
+    /// reads the unfilled depth, where holes are simply invalid.
     pub fn cues(&self, rgb: &[u8], depth_m: &[f32]) -> Vec<f32> {
         let m = &self.weights.meta;
-        let mm: Vec<f32> = depth_m
+        let mut filled = depth_m.to_vec();
+        sim::noise::sensor::fill_depth_holes(&mut filled, m.width, m.height);
+        let mm: Vec<f32> = filled
             .iter()
             .map(|&d| (d * 1000.0).round().clamp(0.0, u16::MAX as f32) / 1000.0)
             .collect();
@@ -282,6 +290,31 @@ mod tests {
     use sim::noise::actuation::ActuationNoise;
     use sim::scene::apartment::Split;
 
+    /// A val scene's environment (no actuation noise) after the first free forward step of a
+    /// turning search from its start, with the true states before and after that step.
+    fn first_free_forward_step() -> (NavEnv, AgentState, AgentState) {
+        let eps = split_episodes(Split::Val, 2, 5, Some(1)).unwrap();
+        let set = EpisodeSet::new(eps, false, "val").unwrap();
+        let ep = &set.episodes[0];
+        let cfg = EnvConfig {
+            actuation: ActuationNoise::noiseless(),
+            ..EnvConfig::default()
+        };
+        let mut env = NavEnv::new(set.scenes[&ep.scene_id].clone(), cfg, ep, 0).unwrap();
+        let mut before = env.true_state();
+        for _ in 0..24 {
+            env.step(Action::MoveForward);
+            if !env.proprio().collided {
+                break;
+            }
+            env.step(Action::TurnLeft);
+            before = env.true_state();
+        }
+        assert!(!env.proprio().collided, "no free forward step found");
+        let after = env.true_state();
+        (env, before, after)
+    }
+
     /// The shipped VO's translation-only refinement on rendered frames of a val scene, with the
     /// yaw held at the truth: with the zero-motion test, a step that only turned (as a forward
     /// step blocked at once does, by the actuation's yaw noise) comes out with no translation,
@@ -296,26 +329,7 @@ mod tests {
                 .with_standing(standing)
         };
         let (with, without) = (load(Some(Standing::default())), load(None));
-        let eps = split_episodes(Split::Val, 2, 5, Some(1)).unwrap();
-        let set = EpisodeSet::new(eps, false, "val").unwrap();
-        let ep = &set.episodes[0];
-        let cfg = EnvConfig {
-            actuation: ActuationNoise::noiseless(),
-            ..EnvConfig::default()
-        };
-        let mut env = NavEnv::new(set.scenes[&ep.scene_id].clone(), cfg, ep, 0).unwrap();
-        // The first free forward step of a turning search from the start.
-        let mut before = env.true_state();
-        for _ in 0..24 {
-            env.step(Action::MoveForward);
-            if !env.proprio().collided {
-                break;
-            }
-            env.step(Action::TurnLeft);
-            before = env.true_state();
-        }
-        assert!(!env.proprio().collided, "no free forward step found");
-        let after = env.true_state();
+        let (env, before, after) = first_free_forward_step();
         let turned = AgentState {
             yaw_rad: before.yaw_rad + 0.05,
             ..before
@@ -347,5 +361,46 @@ mod tests {
         assert_eq!(on[1], off[1], "the forward step is kept as refined");
         let err = (on[1].dx - truth.dx).hypot(on[1].dz - truth.dz);
         assert!(err < 0.02, "{:?} vs {truth:?}", on[1]);
+    }
+
+    /// The same free forward step seen through Redwood depth noise (its invalid border, its
+    /// disparity quantisation): the cues carry no hole, and the refined step, the yaw held at
+    /// the truth, stays within 5 cm of the truth (0.6 cm measured; without the fill the cues
+    /// keep the holes).
+    #[test]
+    fn a_step_through_redwood_depth_noise_fills_the_holes_and_keeps_its_translation() {
+        let root = Path::new(env!("CARGO_MANIFEST_DIR"));
+        let odo = Odometry::load(&root.join("assets/vo/cpu/model.safetensors"), 2)
+            .unwrap()
+            .with_heading(Some(HeadingConfig::default()));
+        let redwood = sim::noise::sensor::RedwoodModel::load(
+            &root.join("assets/noise/redwood-depth-dist-model.npy"),
+        )
+        .unwrap();
+        let (env, before, after) = first_free_forward_step();
+        let cam = odo.camera();
+        let mut rng = sim::rng::Rng::new(3);
+        let mut cues = |s: &AgentState| {
+            let f = env.assets().renderer.render(&cam, &cam.pose_of(s));
+            let noisy = redwood.apply(&f.depth_m, cam.width, cam.height, 1.0, &mut rng);
+            assert!(noisy.contains(&0.0), "the noise leaves holes");
+            odo.cues(&f.rgb, &noisy)
+        };
+        let (c0, c1) = (cues(&before), cues(&after));
+        let px = cam.width * cam.height;
+        for c in [&c0, &c1] {
+            assert!(
+                c[3 * px..4 * px].iter().all(|&d| d > 0.0),
+                "a hole in the cues"
+            );
+        }
+        let pose = |s: &AgentState| Pose2::new(s.position.x, s.position.z, s.yaw_rad);
+        let truth = pose(&before).relative(&pose(&after));
+        let pairs = [(&c0[..], &c1[..])];
+        let net = odo.network(&pairs).unwrap();
+        let prior = StepPrior::new(Some(truth.dyaw), Some(Action::MoveForward), false);
+        let m = odo.refine(&pairs, &net, &[prior])[0];
+        let err = (m.dx - truth.dx).hypot(m.dz - truth.dz);
+        assert!(err < 0.05, "{m:?} vs {truth:?}");
     }
 }

@@ -1,5 +1,8 @@
 //! Denoisers for noisy RGB observations (the paper's Table IV): a separable Gaussian blur and an
 //! edge-preserving bilateral filter. Images are interleaved u8 RGB, row-major, top row first.
+//! And the hole filler of depth images (`fill_depth_holes`): a depth camera reports "no reading"
+//! as 0 (the Redwood model's invalid border, its far range), which a consumer must not read as
+//! an obstacle at 0 m.
 
 use rayon::prelude::*;
 
@@ -118,6 +121,75 @@ pub fn bilateral_rgb(
     out
 }
 
+/// Whether a depth reading (metres) is a reading: finite and positive (0 = no reading).
+fn is_reading(d: f32) -> bool {
+    d.is_finite() && d > 0.0
+}
+
+/// Fills the holes of a row-major `w` x `h` depth image (metres; 0, negative or non-finite =
+/// no reading) in place: each hole takes the nearest reading on its row (the left one on a
+/// tie); a row without any reading copies the nearest row that has one (the upper on a tie).
+/// An image without readings is left as it is; one without holes is unchanged.
+pub fn fill_depth_holes(depth_m: &mut [f32], w: usize, h: usize) {
+    assert_eq!(depth_m.len(), w * h, "depth buffer must be w*h");
+    let mut has_reading = vec![false; h];
+    for (j, row) in depth_m.chunks_mut(w.max(1)).enumerate().take(h) {
+        // Distance to and value of the nearest reading on the left, sweeping right.
+        let mut left: Vec<Option<(usize, f32)>> = vec![None; w];
+        let mut last = None;
+        for (i, &d) in row.iter().enumerate() {
+            if is_reading(d) {
+                last = Some((i, d));
+            }
+            left[i] = last;
+        }
+        has_reading[j] = last.is_some();
+        if last.is_none() {
+            continue;
+        }
+        let mut right = None;
+        for i in (0..w).rev() {
+            if is_reading(row[i]) {
+                right = Some((i, row[i]));
+                continue;
+            }
+            row[i] = match (left[i], right) {
+                (Some((l, dl)), Some((r, dr))) => {
+                    if i - l <= r - i {
+                        dl
+                    } else {
+                        dr
+                    }
+                }
+                (Some((_, d)), None) | (None, Some((_, d))) => d,
+                (None, None) => unreachable!("the row has a reading"),
+            };
+        }
+    }
+    if has_reading.iter().all(|&r| r) || !has_reading.iter().any(|&r| r) {
+        return;
+    }
+    for j in 0..h {
+        if has_reading[j] {
+            continue;
+        }
+        let up = (0..j).rev().find(|&k| has_reading[k]);
+        let down = (j + 1..h).find(|&k| has_reading[k]);
+        let src = match (up, down) {
+            (Some(u), Some(d)) => {
+                if j - u <= d - j {
+                    u
+                } else {
+                    d
+                }
+            }
+            (Some(k), None) | (None, Some(k)) => k,
+            (None, None) => unreachable!("some row has a reading"),
+        };
+        depth_m.copy_within(src * w..(src + 1) * w, j * w);
+    }
+}
+
 #[cfg(test)]
 mod tests {
     use super::*;
@@ -189,5 +261,36 @@ mod tests {
             e_bil < e_noisy,
             "bilateral {e_bil} still denoises (noisy {e_noisy})"
         );
+    }
+
+    #[test]
+    fn depth_holes_take_the_nearest_reading_and_whole_images_are_unchanged() {
+        let (w, h) = (5, 4);
+        let clean: Vec<f32> = (0..w * h).map(|k| 1.0 + k as f32 * 0.1).collect();
+        let mut same = clean.clone();
+        fill_depth_holes(&mut same, w, h);
+        assert_eq!(same, clean, "no holes: unchanged");
+
+        let nan = f32::NAN;
+        #[rustfmt::skip]
+        let mut d = vec![
+            0.0, 2.0, 0.0, 0.0, 3.0, // nearest on the row; a tie takes the left
+            0.0, 0.0, 0.0, 0.0, 0.0, // no reading: copies the upper row (a tie)
+            nan, -1.0, 4.0, f32::INFINITY, 0.0, // every kind of hole
+            0.0, 0.0, 0.0, 0.0, 5.0,
+        ];
+        fill_depth_holes(&mut d, w, h);
+        #[rustfmt::skip]
+        let want = vec![
+            2.0, 2.0, 2.0, 3.0, 3.0,
+            2.0, 2.0, 2.0, 3.0, 3.0,
+            4.0, 4.0, 4.0, 4.0, 4.0,
+            5.0, 5.0, 5.0, 5.0, 5.0,
+        ];
+        assert_eq!(d, want);
+
+        let mut empty = vec![0.0f32; w * h];
+        fill_depth_holes(&mut empty, w, h);
+        assert!(empty.iter().all(|&v| v == 0.0), "nothing to fill from");
     }
 }

@@ -6,7 +6,7 @@ use crate::error::SimError;
 use crate::rng::Rng;
 use std::path::Path;
 
-pub use super::denoise::{bilateral_rgb, gaussian_blur_rgb};
+pub use super::denoise::{bilateral_rgb, fill_depth_holes, gaussian_blur_rgb};
 
 /// Adds N(0, sigma) to every channel in [0, 1] units, clips to [0, 1] and requantises to u8
 /// (the paper's Table IV uses sigma = 0.01, 0.03, 0.05). `sigma <= 0` leaves the image untouched.
