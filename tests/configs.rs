@@ -145,4 +145,20 @@ fn policy_configs_check_the_success_radius_and_sync_frac() {
     );
     let e = refused("seed = 8", "seed = 8\nsync_frac = 0.0");
     assert!(e.contains("train.sync_frac must be in (0, 1]"), "{e}");
+    // Training noise is written as `eval --noise` takes it.
+    assert_eq!(tight.env.noise, None);
+    let e = refused(
+        "success_distance_m = 0.2",
+        "success_distance_m = 0.2\nnoise = \"kinect\"",
+    );
+    assert!(e.contains("env.noise: 'kinect'"), "{e}");
+    let p = tmp.path().join("c.toml");
+    let noisy = "success_distance_m = 0.2\nnoise = \"rgb=0.05,redwood\"";
+    std::fs::write(&p, text.replace("success_distance_m = 0.2", noisy)).unwrap();
+    let spec = TrainPolicyConfig::load(&p)
+        .unwrap()
+        .env
+        .noise_spec()
+        .unwrap();
+    assert_eq!((spec.rgb_sigma, spec.redwood), (Some(0.05), true));
 }

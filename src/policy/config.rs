@@ -68,6 +68,21 @@ pub struct EnvSection {
     /// whose goal estimate drifts, to stop nearer its estimate.
     #[serde(default = "default_success_distance")]
     pub success_distance_m: f32,
+    /// Training only: sensor noise on what the agent sees, written as `uvonav eval --noise`
+    /// takes it (`none`, `rgb=SIGMA`, `redwood`, `rgb=SIGMA,redwood`): the paper's Table IV
+    /// agents meet their noise in training. Each environment draws its own noise stream.
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub noise: Option<String>,
+}
+
+impl EnvSection {
+    /// The training noise ([`EnvSection::noise`]; none when absent).
+    pub fn noise_spec(&self) -> Result<crate::eval::NoiseSpec> {
+        match &self.noise {
+            None => Ok(Default::default()),
+            Some(s) => s.parse().map_err(|e| anyhow::anyhow!("env.noise: {e}")),
+        }
+    }
 }
 
 fn default_success_distance() -> f32 {
@@ -163,6 +178,7 @@ impl TrainPolicyConfig {
             "env.success_distance_m must be in (0, 0.36], not {}",
             self.env.success_distance_m
         );
+        self.env.noise_spec()?;
         anyhow::ensure!(
             self.train.sync_frac > 0.0 && self.train.sync_frac <= 1.0,
             "train.sync_frac must be in (0, 1], not {}",

@@ -1,9 +1,11 @@
 //! The environments of a `train-policy` run: a batch stepped together (one render call per step,
-//! the VO's camera as an extra view for a GPS-free run), fresh episodes drawn as others end, and
-//! the policy's (and the AIM's) inputs read out of them for the goal sensor of the run.
+//! the VO's camera as an extra view for a GPS-free run), fresh episodes drawn as others end, the
+//! run's sensor noise on their frames (`[env] noise`), and the policy's (and the AIM's) inputs
+//! read out of them for the goal sensor of the run.
 
 use crate::eval::drift::goal_point;
 use crate::eval::episodes::EpisodeSet;
+use crate::eval::Sensors;
 use crate::policy::config::GoalSensor;
 use crate::policy::net::AimInputs;
 use crate::policy::obs::{action_id, goal_features, normalise_depth, StepTensors};
@@ -11,7 +13,8 @@ use crate::policy::vo_goal::VoGoalSensor;
 use crate::policy::{PolicyNet, RecurrentState};
 use anyhow::Result;
 use candle_core::{Device, Tensor};
-use sim::env::{BatchEnv, EnvConfig, NavEnv};
+use sim::agent::Action;
+use sim::env::{BatchEnv, EnvConfig, NavEnv, StepOutcome};
 use sim::rng::Rng;
 
 /// The environments of a run and everything per environment the runner carries between steps.
@@ -29,6 +32,10 @@ pub(super) struct Envs<'a> {
     /// from it (rho, phi), updated once per step from the VO camera's view.
     pub(super) vo: Option<VoGoalSensor>,
     pub(super) vo_goal: Vec<[f32; 2]>,
+    /// The sensor noise on every frame (clean: none), and each environment's noise streams
+    /// (the main camera's, then each extra view's), drawn afresh with each episode.
+    sensors: Sensors,
+    noise_rngs: Vec<Vec<Rng>>,
 }
 
 impl<'a> Envs<'a> {
@@ -38,6 +45,7 @@ impl<'a> Envs<'a> {
         n: usize,
         seed: u64,
         vo: Option<VoGoalSensor>,
+        sensors: Sensors,
     ) -> Result<Self> {
         let mut rng = Rng::derive(seed, 0xe915);
         let mut started = 0;
@@ -57,7 +65,13 @@ impl<'a> Envs<'a> {
             started,
             vo,
             vo_goal: vec![[0.0; 2]; n],
+            sensors,
+            noise_rngs: vec![],
         };
+        for i in 0..n {
+            envs.noise_rngs.push(envs.noise_streams(i as u64));
+            envs.corrupt(i);
+        }
         if let Some(vo) = &mut envs.vo {
             for i in 0..n {
                 vo.reset(i);
@@ -65,6 +79,51 @@ impl<'a> Envs<'a> {
         }
         envs.update_vo_goals(&vec![true; n])?;
         Ok(envs)
+    }
+
+    /// The noise streams of the `started`-th episode of the run.
+    fn noise_streams(&self, started: u64) -> Vec<Rng> {
+        let base = Rng::derive(self.seed, 0x0b5e_0000 ^ started).next_u64();
+        (0..=self.batch.views.len() as u64)
+            .map(|k| Rng::derive(base, k))
+            .collect()
+    }
+
+    /// Puts the run's sensor noise on environment `i`'s frames, as rendered. The policy reads
+    /// the main camera's depth alone (its RGB is left as rendered); the VO reads its view's
+    /// RGB and depth.
+    fn corrupt(&mut self, i: usize) {
+        if self.sensors.is_clean() {
+            return;
+        }
+        let (w, h) = (self.config.camera.width, self.config.camera.height);
+        let rngs = &mut self.noise_rngs[i];
+        let b = &mut self.batch;
+        let px = w * h;
+        let depth = &mut b.depth_m[i * px..(i + 1) * px];
+        self.sensors.apply_to(None, depth, w, h, &mut rngs[0]);
+        for (v, rng) in b.views.iter_mut().zip(&mut rngs[1..]) {
+            let (w, h) = (v.camera.width, v.camera.height);
+            let px = w * h;
+            self.sensors.apply(
+                &mut v.rgb[i * px * 3..(i + 1) * px * 3],
+                &mut v.depth_m[i * px..(i + 1) * px],
+                w,
+                h,
+                rng,
+            );
+        }
+    }
+
+    /// Steps every environment (one render call), puts the noise on the new frames and moves
+    /// the VO goals on.
+    pub(super) fn step(&mut self, actions: &[Action]) -> Result<Vec<Option<StepOutcome>>> {
+        let outs = self.batch.step(actions);
+        for i in 0..self.batch.envs.len() {
+            self.corrupt(i);
+        }
+        self.update_vo_goals(&vec![true; actions.len()])?;
+        Ok(outs)
     }
 
     /// Moves the VO goal of the environments `active` on by their latest frames (a first frame
@@ -129,8 +188,10 @@ impl<'a> Envs<'a> {
             self.seed,
             self.started,
         )?;
+        self.noise_rngs[i] = self.noise_streams(self.started);
         self.started += 1;
         self.batch.replace(i, env);
+        self.corrupt(i);
         self.reward_sum[i] = 0.0;
         if let Some(vo) = &mut self.vo {
             vo.reset(i);
@@ -249,4 +310,60 @@ pub(super) fn step_values(
 /// target); 0 without a VO goal sensor.
 pub(super) fn vo_yaw(envs: &Envs, i: usize) -> f32 {
     envs.vo.as_ref().map_or(0.0, |v| v.yaw(i))
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use crate::eval::episodes::split_episodes;
+    use sim::render::CameraSpec;
+    use sim::scene::apartment::Split;
+
+    /// Environments of a GPS-free run with RGB and Redwood noise in training: holes in the
+    /// policy camera's depth (its RGB as rendered), the VO camera's RGB and depth noisy; the
+    /// same seed gives the same noise, and a restarted episode draws fresh noise streams.
+    #[test]
+    fn training_noise_corrupts_the_frames_reproducibly() {
+        let eps = split_episodes(Split::Val, 2, 5, Some(1)).unwrap();
+        let set = EpisodeSet::new(eps, false, "val").unwrap();
+        let config = EnvConfig {
+            camera: CameraSpec::new(24, 16),
+            ..EnvConfig::default()
+        };
+        let weights = std::path::Path::new(env!("CARGO_MANIFEST_DIR"))
+            .join("assets/vo/cpu/model.safetensors");
+        let make = |noise: &str| {
+            let sensors = Sensors::new(noise.parse().unwrap(), None).unwrap();
+            let vo = VoGoalSensor::new(crate::vo::odometry::Odometry::load(&weights, 0).unwrap());
+            let mut envs = Envs::new(&set, config.clone(), 2, 7, Some(vo), sensors).unwrap();
+            envs.step(&[Action::TurnLeft, Action::MoveForward]).unwrap();
+            envs
+        };
+        let (clean, a, b) = (
+            make("none"),
+            make("rgb=0.05,redwood"),
+            make("rgb=0.05,redwood"),
+        );
+        assert!(
+            clean.batch.depth_m.iter().all(|&d| d > 0.0),
+            "rendered: no hole"
+        );
+        assert!(a.batch.depth_m.contains(&0.0), "Redwood's border: holes");
+        assert_eq!(a.batch.rgb, clean.batch.rgb, "the policy reads depth only");
+        assert_ne!(
+            a.batch.views[0].rgb, clean.batch.views[0].rgb,
+            "the VO's RGB is noisy"
+        );
+        assert!(a.batch.views[0].depth_m.contains(&0.0));
+        assert_eq!(a.batch.depth_m, b.batch.depth_m, "same seed, same noise");
+        assert_eq!(a.batch.views[0].rgb, b.batch.views[0].rgb);
+        let mut c = make("redwood");
+        let before = c.noise_rngs[0][0].clone().next_u64();
+        c.restart(0).unwrap();
+        assert_ne!(
+            c.noise_rngs[0][0].clone().next_u64(),
+            before,
+            "fresh streams"
+        );
+    }
 }

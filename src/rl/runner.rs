@@ -18,6 +18,7 @@ use super::storage::RolloutStorage;
 use super::update::{update_dist, Targets};
 use crate::eval::drift::goal_point;
 use crate::eval::episodes::{split_episodes, EpisodeSet};
+use crate::eval::Sensors;
 use crate::nn::init::SeededVarMap;
 use crate::nn::io::named_vars;
 use crate::policy::config::{GoalSensor, PolicyMeta, TrainPolicyConfig};
@@ -241,12 +242,17 @@ pub fn train_with(cfg: &TrainPolicyConfig, out: &Path, comm: &dyn Comm) -> Resul
         }
         _ => None,
     };
+    let sensors = Sensors::new(cfg.env.noise_spec()?, None)?;
+    if !sensors.is_clean() && rank == 0 {
+        eprintln!("train-policy: sensor noise {} in training", sensors.spec);
+    }
     let mut envs = Envs::new(
         &set,
         env_config,
         n,
         salt(Rng::derive(cfg.train.seed, 0x7a11 + state.updates).next_u64()),
         vo,
+        sensors,
     )?;
     let expert = ShortestPathFollower::default();
     let sensor = cfg.train.goal_sensor;
@@ -337,8 +343,7 @@ pub fn train_with(cfg: &TrainPolicyConfig, out: &Path, comm: &dyn Comm) -> Resul
                 storage.expert[row + i] = label.id() as u32;
                 actions.push(Action::from_id(act as u8).expect("an action id"));
             }
-            let outs = envs.batch.step(&actions);
-            envs.update_vo_goals(&vec![true; n])?;
+            let outs = envs.step(&actions)?;
             let mut truncated = vec![];
             for (i, o) in outs.iter().enumerate() {
                 let o: &StepOutcome = o.as_ref().expect("every slot runs an episode");
