@@ -202,12 +202,8 @@ impl Agent for PolicyAgent {
                         Ok((f.rgb, f.depth_m))
                     })
                     .collect::<Result<_>>()?;
-                let start: Vec<[f32; 2]> = obs.iter().map(|o| o.proprio.pointgoal).collect();
-                let proprio: Vec<_> = obs
-                    .iter()
-                    .map(|o| (o.proprio.prev_action, o.proprio.collided))
-                    .collect();
-                vo.goals(&frames, &start, &proprio, active)?
+                let proprio: Vec<_> = obs.iter().map(|o| o.proprio).collect();
+                vo.goals(&frames, &proprio, active)?
             }
         };
         for (i, o) in obs.iter().enumerate() {

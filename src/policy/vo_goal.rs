@@ -9,7 +9,7 @@ use crate::vo::heading::{ManhattanHeading, WallDirection};
 use crate::vo::odometry::{Odometry, StepPrior};
 use anyhow::Result;
 use rayon::prelude::*;
-use sim::agent::Action;
+use sim::env::Proprio;
 use sim::render::CameraSpec;
 
 /// The goal (x right, z back, metres) of the agent's frame as the pointgoal (rho m, phi rad,
@@ -107,14 +107,13 @@ impl VoGoalSensor {
     }
 
     /// The dead-reckoned pointgoal of every slot: `frames[i]` is slot i's VO-camera frame (RGB,
-    /// depth in metres), `start_goals[i]` its static pointgoal, `proprio[i]` the action that led
-    /// into the frame and the collision bit it returned; inactive slots get [0, 0] and keep
-    /// their state. The motions of all slots with a previous frame run as one VO batch.
+    /// depth in metres), `proprio[i]` its proprioception (the static pointgoal, the action that
+    /// led into the frame and the collision bit it returned); inactive slots get [0, 0] and
+    /// keep their state. The motions of all slots with a previous frame run as one VO batch.
     pub fn goals(
         &mut self,
         frames: &[(&[u8], &[f32])],
-        start_goals: &[[f32; 2]],
-        proprio: &[(Option<Action>, bool)],
+        proprio: &[Proprio],
         active: &[bool],
     ) -> Result<Vec<[f32; 2]>> {
         let n = frames.len();
@@ -149,7 +148,8 @@ impl VoGoalSensor {
         let mut priors = Vec::with_capacity(pairs.len());
         for (&i, n) in with_prev.iter().zip(&net) {
             let yaw = self.slots[i].goal.pin_step(n.dyaw, walls[i]);
-            priors.push(StepPrior::new(yaw, proprio[i].0, proprio[i].1));
+            let p = &proprio[i];
+            priors.push(StepPrior::new(yaw, p.prev_action, p.collided));
         }
         let motions = odo.refine(&pairs, &net, &priors);
         let mut motion_of = vec![None; n];
@@ -165,7 +165,7 @@ impl VoGoalSensor {
             if motion_of[i].is_none() {
                 s.goal.pin_start(walls[i]);
             }
-            out[i] = s.goal.step(start_goals[i], motion_of[i]);
+            out[i] = s.goal.step(proprio[i].pointgoal, motion_of[i]);
             s.prev_cues = cues[i].take();
         }
         Ok(out)
@@ -257,7 +257,6 @@ mod tests {
                 ..EnvConfig::default()
             };
             let mut env = NavEnv::new(set.scenes[&ep.scene_id].clone(), cfg, ep, 3).unwrap();
-            let start = env.proprio().pointgoal;
             let mut sensor = VoGoalSensor::new(odo);
             sensor.reset(0);
             let actions = [
@@ -277,12 +276,7 @@ mod tests {
                     .renderer
                     .render(&cam, &cam.pose_of(&env.true_state()));
                 let got = sensor
-                    .goals(
-                        &[(&frame.rgb, &frame.depth_m)],
-                        &[start],
-                        &[(env.proprio().prev_action, env.proprio().collided)],
-                        &[true],
-                    )
+                    .goals(&[(&frame.rgb, &frame.depth_m)], &[env.proprio()], &[true])
                     .unwrap()[0];
                 // Privileged in this test only: the truth the estimate is checked against.
                 let (e, t) = (

@@ -142,19 +142,8 @@ impl<'a> Envs<'a> {
                 )
             })
             .collect();
-        let start: Vec<[f32; 2]> = self
-            .batch
-            .envs
-            .iter()
-            .map(|e| e.proprio().pointgoal)
-            .collect();
-        let proprio: Vec<_> = self
-            .batch
-            .envs
-            .iter()
-            .map(|e| (e.proprio().prev_action, e.proprio().collided))
-            .collect();
-        let goals = vo.goals(&frames, &start, &proprio, active)?;
+        let proprio: Vec<_> = self.batch.envs.iter().map(|e| e.proprio()).collect();
+        let goals = vo.goals(&frames, &proprio, active)?;
         for (i, g) in goals.into_iter().enumerate() {
             if active[i] {
                 self.vo_goal[i] = g;
