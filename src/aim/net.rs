@@ -29,6 +29,12 @@ pub struct AimConfig {
     /// Weights of the two cross-entropies in L_vc (0.05 and 0.05).
     pub place_weight: f64,
     pub head_weight: f64,
+    /// F_a enters the policy attached, so the policy gradient trains the AIM as well as L_vc
+    /// (the paper's joint training, Table II row 12; with both weights 0, row 11's "AIM
+    /// without L_vc"). Off by default: the authors' code detaches F_a, and the AIM learns from
+    /// L_vc alone (row 10's "only L_vc").
+    #[serde(default)]
+    pub joint: bool,
 }
 
 impl Default for AimConfig {
@@ -41,6 +47,7 @@ impl Default for AimConfig {
             cells: CellsConfig::default(),
             place_weight: 0.05,
             head_weight: 0.05,
+            joint: false,
         }
     }
 }

@@ -282,8 +282,8 @@ impl PolicyNet {
             self.action.forward(x.prev_action)?,
         ];
         // The AIM over the same rows, from its part of the state; F_a enters the policy
-        // detached (the authors' code: the policy gradient does not reach the AIM, which
-        // learns from L_vc alone).
+        // detached unless `aim.joint` (the authors' code: the policy gradient does not reach
+        // the AIM, which learns from L_vc alone).
         let aim = match (&self.aim, x.aim, &state.aim) {
             (Some(net), Some(inp), Some(s)) => {
                 let out = net.forward(
@@ -295,7 +295,11 @@ impl PolicyNet {
                     },
                     s,
                 )?;
-                feats.push(out.features.detach());
+                feats.push(if net.cfg.joint {
+                    out.features.clone()
+                } else {
+                    out.features.detach()
+                });
                 Some(out)
             }
             (None, None, _) => None,
@@ -487,5 +491,99 @@ mod tests {
             close(&a.get(2).unwrap(), &c.get(2).unwrap()) > 1e-4,
             "after it"
         );
+    }
+
+    /// F_a is detached by default (the AIM learns from L_vc alone); with `aim.joint` the policy's
+    /// outputs carry gradient into every AIM parameter that shapes F_a.
+    #[test]
+    fn the_policy_gradient_reaches_the_aim_only_when_joint() {
+        use crate::aim::cells::CellsConfig;
+        for joint in [false, true] {
+            let aim = AimConfig {
+                hidden: 8,
+                action_embedding: 4,
+                collision_embedding: 2,
+                features: 3,
+                cells: CellsConfig {
+                    place_per_axis: 4,
+                    place_extent_m: 5.0,
+                    place_sigma_m: 1.0,
+                    head_cells: 6,
+                    head_kappa: 5.0,
+                },
+                joint,
+                ..AimConfig::default()
+            };
+            let cfg = PolicyConfig {
+                aim_features: 3,
+                aim: Some(aim),
+                ..tiny().1
+            };
+            let vm = VarMap::new();
+            let vb = VarBuilder::from_backend(
+                Box::new(SeededVarMap::new(vm.clone(), 5)),
+                DType::F32,
+                Device::Cpu,
+            );
+            let net = PolicyNet::new(vb, &cfg).unwrap();
+            let (t, b) = (3, 2);
+            let (d, g, p, r) = inputs(t, b, vec![1.0, 1.0, 0.0, 0.0, 0.0, 0.0]);
+            let a = net.aim.as_ref().unwrap();
+            let collided =
+                Tensor::from_vec(vec![0u32, 1, 0, 0, 1, 0], t * b, &Device::Cpu).unwrap();
+            let mut place = vec![];
+            for i in 0..t * b {
+                place.extend(a.place.code((i as f32 - 2.0, 1.0)));
+            }
+            let start_place =
+                Tensor::from_vec(place, (t * b, a.place.len()), &Device::Cpu).unwrap();
+            let x = PolicyInput {
+                depth: &d,
+                goal: &g,
+                prev_action: &p,
+                resets: &r,
+                aim: Some(AimInputs {
+                    collided: &collided,
+                    start_place: &start_place,
+                }),
+            };
+            let s = RecurrentState::zeros(&cfg, b, &Device::Cpu).unwrap();
+            let o = net.forward(&x, &s).unwrap();
+            let loss = (o.logits.sum_all().unwrap() + o.values.sum_all().unwrap()).unwrap();
+            let grads = loss.backward().unwrap();
+            let data = vm.data().lock().unwrap();
+            let mut aim_vars = 0;
+            let mut reached = 0;
+            for (name, var) in data.iter().filter(|(n, _)| n.starts_with("aim.")) {
+                aim_vars += 1;
+                let g = grads
+                    .get(var.as_tensor())
+                    .map(|g| {
+                        g.abs()
+                            .unwrap()
+                            .sum_all()
+                            .unwrap()
+                            .to_scalar::<f32>()
+                            .unwrap()
+                    })
+                    .unwrap_or(0.0);
+                if g > 0.0 {
+                    reached += 1;
+                } else if joint {
+                    eprintln!("{name}: no gradient");
+                }
+            }
+            assert!(aim_vars > 0);
+            if joint {
+                assert!(reached > 0, "joint: the policy gradient reaches the AIM");
+            } else {
+                assert_eq!(reached, 0, "detached: no policy gradient in the AIM");
+            }
+            // The policy's own parameters get gradient either way.
+            let goal = data
+                .get("goal.weight")
+                .map(|v| grads.get(v.as_tensor()).is_some());
+            assert_eq!(goal, Some(true));
+        }
     }
 }
