@@ -244,15 +244,16 @@ impl AimNet {
 }
 
 #[cfg(test)]
-mod tests {
+pub(crate) mod tests {
     use super::*;
     use crate::nn::init::SeededVarMap;
     use crate::policy::net::NO_ACTION;
     use candle_core::{DType, Device};
     use candle_nn::VarMap;
 
-    fn tiny(vm: &VarMap) -> AimNet {
-        let cfg = AimConfig {
+    /// A tiny AIM for tests (16 hidden, F_a of 3, 16 place and 6 head-direction cells).
+    pub(crate) fn tiny_config() -> AimConfig {
+        AimConfig {
             hidden: 16,
             action_embedding: 4,
             collision_embedding: 2,
@@ -265,7 +266,11 @@ mod tests {
                 head_kappa: 5.0,
             },
             ..AimConfig::default()
-        };
+        }
+    }
+
+    fn tiny(vm: &VarMap) -> AimNet {
+        let cfg = tiny_config();
         let vb = VarBuilder::from_backend(
             Box::new(SeededVarMap::new(vm.clone(), 9)),
             DType::F32,

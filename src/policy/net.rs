@@ -497,22 +497,10 @@ mod tests {
     /// outputs carry gradient into every AIM parameter that shapes F_a.
     #[test]
     fn the_policy_gradient_reaches_the_aim_only_when_joint() {
-        use crate::aim::cells::CellsConfig;
         for joint in [false, true] {
             let aim = AimConfig {
-                hidden: 8,
-                action_embedding: 4,
-                collision_embedding: 2,
-                features: 3,
-                cells: CellsConfig {
-                    place_per_axis: 4,
-                    place_extent_m: 5.0,
-                    place_sigma_m: 1.0,
-                    head_cells: 6,
-                    head_kappa: 5.0,
-                },
                 joint,
-                ..AimConfig::default()
+                ..crate::aim::net::tests::tiny_config()
             };
             let cfg = PolicyConfig {
                 aim_features: 3,
