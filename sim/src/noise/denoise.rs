@@ -133,9 +133,14 @@ fn is_reading(d: f32) -> bool {
 pub fn fill_depth_holes(depth_m: &mut [f32], w: usize, h: usize) {
     assert_eq!(depth_m.len(), w * h, "depth buffer must be w*h");
     let mut has_reading = vec![false; h];
+    // Distance to and value of the nearest reading on the left, sweeping right (one buffer
+    // for every row; a row without holes, as every rendered row, is skipped).
+    let mut left: Vec<Option<(usize, f32)>> = vec![None; w];
     for (j, row) in depth_m.chunks_mut(w.max(1)).enumerate().take(h) {
-        // Distance to and value of the nearest reading on the left, sweeping right.
-        let mut left: Vec<Option<(usize, f32)>> = vec![None; w];
+        if row.iter().all(|&d| is_reading(d)) {
+            has_reading[j] = !row.is_empty();
+            continue;
+        }
         let mut last = None;
         for (i, &d) in row.iter().enumerate() {
             if is_reading(d) {
