@@ -10,18 +10,18 @@
 use super::dist::Comm;
 use super::envs::{aim_rows, aim_tensors, observe, step_values, vo_yaw, Envs};
 use super::gae::{gae, Rollout};
-use super::replay::Replay;
+use super::replay::{Replay, ReplayConfig};
 use super::run_folder::{
     plot_curves, read_rows, row_line, Finished, Folder, Row, TrainState, CSV_HEADER,
 };
 use super::storage::RolloutStorage;
-use super::update::{update_dist, Targets};
+use super::update::{update_dist, Targets, UpdateStats};
 use crate::eval::drift::goal_point;
 use crate::eval::episodes::{split_episodes, EpisodeSet};
 use crate::eval::Sensors;
 use crate::nn::init::SeededVarMap;
 use crate::nn::io::named_vars;
-use crate::policy::config::{GoalSensor, PolicyMeta, TrainPolicyConfig};
+use crate::policy::config::{GoalSensor, Phase, PolicyMeta, TrainPolicyConfig};
 use crate::policy::net::AimInputs;
 use crate::policy::obs::{choose, StepTensors};
 use crate::policy::vo_goal::VoGoalSensor;
@@ -61,6 +61,11 @@ pub fn train(cfg: &TrainPolicyConfig, out: &Path) -> Result<TrainState> {
 /// worker takes worker 0's weights, optimiser state and progress; each then steps its own
 /// environments (its own seeds), and the gradients are averaged every minibatch, so the
 /// weights stay the same everywhere (checked at the end). Frames count all workers'.
+///
+/// Each update: a rollout ([`Actors::collect`]), its advantages (GAE, bootstrapped from the
+/// critic), the PPO / imitation update, the replay's imitation updates where the phase keeps
+/// one ([`Imitation`]), a `train.csv` row ([`Log`]), and a checkpoint every
+/// `checkpoint_every` updates and at each phase's end.
 pub fn train_with(cfg: &TrainPolicyConfig, out: &Path, comm: &dyn Comm) -> Result<TrainState> {
     let dev = Device::Cpu;
     let (rank, workers) = (comm.rank(), comm.size());
@@ -81,6 +86,189 @@ pub fn train_with(cfg: &TrainPolicyConfig, out: &Path, comm: &dyn Comm) -> Resul
         }
     };
     let (folder, resumed) = Folder::open(&out, cfg)?;
+    let set = run_episodes(cfg, &folder)?;
+    let mut camera = CameraSpec::new(cfg.net.depth_width, cfg.net.depth_height);
+    camera.hfov_deg = cfg.env.hfov_deg;
+    let env_config = EnvConfig {
+        camera: camera.clone(),
+        success_distance_m: cfg.env.success_distance_m,
+        ..EnvConfig::default()
+    };
+    let meta = PolicyMeta {
+        net: cfg.net.clone(),
+        goal_sensor: cfg.train.goal_sensor,
+        hfov_deg: cfg.env.hfov_deg,
+        frames: init_frames(cfg),
+        vo: cfg.train.vo.clone(),
+    };
+    let (mut model, mut state) = Model::open(cfg, &folder, resumed, &dev)?;
+    if workers > 1 {
+        model.opt.sync_state(|b| comm.broadcast_from_first(b))?;
+        let first = |x: u64| comm.sum_u64(if rank == 0 { x } else { 0 });
+        state.updates = first(state.updates)?;
+        state.frames = first(state.frames)?;
+        state.episodes = first(state.episodes)?;
+        if rank == 0 {
+            eprintln!(
+                "train-policy: {workers} workers (DD-PPO: gradients averaged over them every minibatch)"
+            );
+        }
+    }
+    let total = cfg.total_frames();
+    let mut log = Log::open(&folder, &state, total)?;
+    if cfg.env.success_distance_m != sim::task::measures::SUCCESS_DISTANCE_M && rank == 0 {
+        eprintln!(
+            "train-policy: success needs a stop within {} m in training (evaluation: {} m)",
+            cfg.env.success_distance_m,
+            sim::task::measures::SUCCESS_DISTANCE_M
+        );
+    }
+    let (n, t_len) = (cfg.train.envs, cfg.train.rollout_steps);
+    let px = camera.width * camera.height;
+    let sensors = Sensors::new(cfg.env.noise_spec()?, None)?;
+    if !sensors.is_clean() && rank == 0 {
+        eprintln!("train-policy: sensor noise {} in training", sensors.spec);
+    }
+    // Environments restart with fresh episodes on resume, drawn from a seed of the update.
+    let envs = Envs::new(
+        &set,
+        env_config,
+        n,
+        salt(Rng::derive(cfg.train.seed, 0x7a11 + state.updates).next_u64()),
+        goal_vo(cfg)?,
+        sensors,
+    )?;
+    let mut actors = Actors {
+        envs,
+        expert: ShortestPathFollower::default(),
+        sensor: cfg.train.goal_sensor,
+        rec: RecurrentState::zeros(&cfg.net, n, &dev)?,
+        done_before: vec![true; n],
+        finished: VecDeque::new(),
+        hw: (camera.height, camera.width),
+        dev: dev.clone(),
+    };
+    let mut storage = RolloutStorage::new(t_len, n, px);
+    if let Some(aim) = &model.net.aim {
+        storage = storage.with_aim(aim.place.len());
+    }
+    let mut imitation = Imitation {
+        replay: None,
+        replayed: RolloutStorage::new(t_len, n, px),
+        announce: rank == 0,
+    };
+    let run_start = Instant::now();
+    let elapsed0 = state.elapsed_s;
+    // This worker's rollouts pre-empted in this process's life.
+    let (mut cut_rollouts, updates0) = (0u64, state.updates);
+    while state.frames < total {
+        let (phase, into) = cfg.phase_at(state.frames);
+        let share = lerp(phase.expert_share_start, phase.expert_share_end, into);
+        let lr = lerp(phase.lr, phase.lr_end, into);
+        let mut rng = Rng::new(salt(
+            Rng::derive(cfg.train.seed, 0xac7 + state.updates).next_u64(),
+        ));
+        let rollout_t0 = Instant::now();
+        storage.begin(actors.rec.detach(), actors.done_before.clone());
+        let updates = state.updates;
+        // DD-PPO: a straggler cuts its rollout once enough of the others are done.
+        let cut = |len: usize| -> Result<bool> {
+            Ok(workers > 1
+                && super::dist::preempt(
+                    len,
+                    t_len,
+                    comm.others_done(updates)?,
+                    workers,
+                    cfg.train.sync_frac,
+                ))
+        };
+        state.episodes += actors.collect(&model.net, &mut storage, share, &mut rng, cut)?;
+        comm.announce_done(state.updates)?;
+        let len = storage.len;
+        cut_rollouts += (len < t_len) as u64;
+        let last = actors.bootstrap(&model.net)?;
+        let values: Vec<Vec<f32>> = (0..len)
+            .map(|t| storage.values[t * n..(t + 1) * n].to_vec())
+            .collect();
+        let (advantages, returns) = gae(
+            &Rollout {
+                rewards: &storage.rewards[..len],
+                values: &values,
+                last_values: &last,
+                terminated: &storage.terminated[..len],
+                truncated: &storage.truncated[..len],
+                truncated_values: &storage.truncated_values[..len],
+            },
+            cfg.train.gamma,
+            cfg.train.gae_lambda,
+        );
+        let rollout_s = rollout_t0.elapsed().as_secs_f64();
+        let update_t0 = Instant::now();
+        let stats = update_dist(
+            &model.net,
+            &mut model.opt,
+            lr,
+            &phase.update,
+            &storage,
+            &Targets {
+                advantages,
+                returns,
+            },
+            &mut rng,
+            &dev,
+            comm,
+        )?;
+        if let Some(rc) = &phase.replay {
+            imitation.learn(&mut model, phase, rc, lr, &storage, &mut rng, comm)?;
+        }
+        let times = (rollout_s, update_t0.elapsed().as_secs_f64());
+        comm.finish_round(state.updates)?;
+        state.frames += comm.sum_u64((n * len) as u64)?;
+        state.updates += 1;
+        log.record(&state, phase, (share, lr), &actors.finished, &stats, times)?;
+        let phase_over = state.frames >= total || cfg.phase_at(state.frames).0.name != phase.name;
+        if phase_over {
+            // Each phase's final weights stay (the checkpoints replace each other).
+            let keep = folder.dir.join(format!("phase-{}.safetensors", phase.name));
+            model.vm.save(&keep)?;
+        }
+        if phase_over || state.updates % cfg.train.checkpoint_every as u64 == 0 {
+            state.elapsed_s = elapsed0 + run_start.elapsed().as_secs_f64();
+            folder.checkpoint(&model.vm, &model.opt, &mut state)?;
+            let meta = PolicyMeta {
+                frames: meta.frames + state.frames,
+                ..meta.clone()
+            };
+            crate::dataset::format::write_atomic(
+                &folder.dir.join("policy.json"),
+                serde_json::to_string_pretty(&meta)?.as_bytes(),
+            )?;
+            plot_curves(&log.rows, WINDOW, &folder.dir.join("curves.png")).ok();
+        }
+    }
+    log.progress.finish(state.frames as usize);
+    if workers > 1 {
+        super::dist::check_workers_agree(&model.vm, comm)?;
+        let cut = comm.sum_u64(cut_rollouts)?;
+        if rank == 0 {
+            eprintln!("train-policy: the {workers} workers' weights agree");
+            eprintln!(
+                "train-policy: {cut} of {} rollouts cut short by DD-PPO's pre-emption (sync_frac {})",
+                (state.updates - updates0) * workers as u64,
+                cfg.train.sync_frac
+            );
+        }
+    }
+    std::fs::copy(
+        folder.dir.join(&state.model_file),
+        folder.dir.join("model.safetensors"),
+    )?;
+    Ok(state)
+}
+
+/// The run's training episodes. They are kept in the run folder: a resumed run reads them back
+/// instead of sampling again (minutes for the whole train split).
+fn run_episodes(cfg: &TrainPolicyConfig, folder: &Folder) -> Result<EpisodeSet> {
     let split = match cfg.env.split.as_str() {
         "train" => Split::Train,
         "val" => Split::Val,
@@ -88,8 +276,6 @@ pub fn train_with(cfg: &TrainPolicyConfig, out: &Path, comm: &dyn Comm) -> Resul
         other => bail!("env.split = '{other}': one of train, val, test"),
     };
     let t0 = Instant::now();
-    // The sampled episodes are kept in the run folder: a resumed run reads them back instead of
-    // sampling again (minutes for the whole train split).
     let ep_path = folder.dir.join("episodes.json.gz");
     let episodes = if ep_path.exists() {
         read_episodes(&ep_path)?.episodes
@@ -119,16 +305,12 @@ pub fn train_with(cfg: &TrainPolicyConfig, out: &Path, comm: &dyn Comm) -> Resul
         set.scenes.len(),
         t0.elapsed().as_secs_f64()
     );
-    let mut camera = CameraSpec::new(cfg.net.depth_width, cfg.net.depth_height);
-    camera.hfov_deg = cfg.env.hfov_deg;
-    let env_config = EnvConfig {
-        camera: camera.clone(),
-        success_distance_m: cfg.env.success_distance_m,
-        ..EnvConfig::default()
-    };
-    // Frames the initial weights had already seen (their run's `policy.json`, when beside them).
-    let init_frames = cfg
-        .train
+    Ok(set)
+}
+
+/// Frames the initial weights had already seen (their run's `policy.json`, when beside them).
+fn init_frames(cfg: &TrainPolicyConfig) -> u64 {
+    cfg.train
         .init
         .as_ref()
         .and_then(|p| {
@@ -137,228 +319,215 @@ pub fn train_with(cfg: &TrainPolicyConfig, out: &Path, comm: &dyn Comm) -> Resul
                 .map(|d| d.join("policy.json"))
         })
         .and_then(|p| PolicyMeta::load(&p).ok())
-        .map_or(0, |m| m.frames);
-    let meta = PolicyMeta {
-        net: cfg.net.clone(),
-        goal_sensor: cfg.train.goal_sensor,
-        hfov_deg: cfg.env.hfov_deg,
-        frames: init_frames,
-        vo: cfg.train.vo.clone(),
-    };
-    let vm = VarMap::new();
-    let vb = VarBuilder::from_backend(
-        Box::new(SeededVarMap::new(vm.clone(), cfg.train.seed)),
-        DType::F32,
-        dev.clone(),
-    );
-    let net = PolicyNet::new(vb, &cfg.net)?;
-    let mut opt = Optimizer::new(OptimizerKind::Adam, named_vars(&vm))?;
-    opt.eps = cfg.train.adam_eps;
-    let mut vm = vm;
-    let mut state = match resumed {
-        Some(s) => {
-            vm.load(folder.dir.join(&s.model_file))
-                .with_context(|| format!("resuming from {}", s.model_file))?;
-            opt.load(&folder.dir.join(&s.optim_file))?;
-            eprintln!(
-                "train-policy: resuming at update {} ({} frames) from {}",
-                s.updates,
-                s.frames,
-                folder.dir.join(&s.model_file).display()
-            );
-            s
-        }
-        None => {
-            if let Some(init) = &cfg.train.init {
-                let path = crate::paths::existing(init, "train.init weights")?;
-                if cfg.net.aim.is_some() {
-                    // The initial weights may have no AIM: it starts from its seeded
-                    // initialisation and the LSTM's weights on F_a from zero.
-                    let new = crate::nn::io::load_into_widening(
-                        &vm,
-                        &path,
-                        "initial policy weights",
-                        "aim.",
-                        &dev,
-                    )?;
-                    if !new.is_empty() {
-                        eprintln!(
-                            "train-policy: {} tensors not in the initial weights start fresh (the AIM; the LSTM's F_a inputs at zero)",
-                            new.len()
-                        );
-                    }
-                } else {
-                    crate::nn::io::load_into(&vm, &path, "initial policy weights", &dev)?;
-                }
-                eprintln!("train-policy: starting from {}", path.display());
-            }
-            TrainState::default()
-        }
-    };
-    if workers > 1 {
-        opt.sync_state(|b| comm.broadcast_from_first(b))?;
-        let first = |x: u64| comm.sum_u64(if rank == 0 { x } else { 0 });
-        state.updates = first(state.updates)?;
-        state.frames = first(state.frames)?;
-        state.episodes = first(state.episodes)?;
-        if rank == 0 {
-            eprintln!(
-                "train-policy: {workers} workers (DD-PPO: gradients averaged over them every minibatch)"
-            );
-        }
-    }
-    let csv_path = folder.dir.join("train.csv");
-    let mut rows = read_rows(&csv_path, state.updates)?;
-    let mut csv = std::fs::File::create(&csv_path)?;
-    writeln!(csv, "{CSV_HEADER}")?;
-    for r in &rows {
-        writeln!(csv, "{}", r.line)?;
-    }
-    csv.flush()?;
+        .map_or(0, |m| m.frames)
+}
 
-    if cfg.env.success_distance_m != sim::task::measures::SUCCESS_DISTANCE_M && rank == 0 {
-        eprintln!(
-            "train-policy: success needs a stop within {} m in training (evaluation: {} m)",
-            cfg.env.success_distance_m,
-            sim::task::measures::SUCCESS_DISTANCE_M
-        );
-    }
-    let (n, t_len) = (cfg.train.envs, cfg.train.rollout_steps);
-    let px = camera.width * camera.height;
-    // Environments restart with fresh episodes on resume, drawn from a seed of the update.
-    let vo = match (&cfg.train.goal_sensor, &cfg.train.vo) {
-        (GoalSensor::Vo, Some(v)) => {
-            eprintln!(
-                "train-policy: GPS-free goal from the VO {} ({} refinement iterations{})",
-                v.weights.display(),
-                v.refine,
-                match (v.walls, v.standing) {
-                    (true, true) => ", heading pinned to the walls, zero-motion test",
-                    (true, false) => ", heading pinned to the walls",
-                    (false, _) => "",
-                }
-            );
-            Some(VoGoalSensor::new(v.odometry()?))
-        }
-        _ => None,
+/// The GPS-free goal sensor of a `goal_sensor = "vo"` run (None for GPS+compass).
+fn goal_vo(cfg: &TrainPolicyConfig) -> Result<Option<VoGoalSensor>> {
+    let (GoalSensor::Vo, Some(v)) = (&cfg.train.goal_sensor, &cfg.train.vo) else {
+        return Ok(None);
     };
-    let sensors = Sensors::new(cfg.env.noise_spec()?, None)?;
-    if !sensors.is_clean() && rank == 0 {
-        eprintln!("train-policy: sensor noise {} in training", sensors.spec);
+    eprintln!(
+        "train-policy: GPS-free goal from the VO {} ({} refinement iterations{})",
+        v.weights.display(),
+        v.refine,
+        match (v.walls, v.standing) {
+            (true, true) => ", heading pinned to the walls, zero-motion test",
+            (true, false) => ", heading pinned to the walls",
+            (false, _) => "",
+        }
+    );
+    Ok(Some(VoGoalSensor::new(v.odometry()?)))
+}
+
+/// The network being trained, its variables and its optimiser.
+struct Model {
+    vm: VarMap,
+    net: PolicyNet,
+    opt: Optimizer,
+}
+
+impl Model {
+    /// The network of `cfg`: resumed from the run folder's checkpoint (`resumed`), else from
+    /// `train.init`'s weights, else from its seeded initialisation; with the run's progress.
+    fn open(
+        cfg: &TrainPolicyConfig,
+        folder: &Folder,
+        resumed: Option<TrainState>,
+        dev: &Device,
+    ) -> Result<(Self, TrainState)> {
+        let vm = VarMap::new();
+        let vb = VarBuilder::from_backend(
+            Box::new(SeededVarMap::new(vm.clone(), cfg.train.seed)),
+            DType::F32,
+            dev.clone(),
+        );
+        let net = PolicyNet::new(vb, &cfg.net)?;
+        let mut opt = Optimizer::new(OptimizerKind::Adam, named_vars(&vm))?;
+        opt.eps = cfg.train.adam_eps;
+        let mut vm = vm;
+        let state = match resumed {
+            Some(s) => {
+                vm.load(folder.dir.join(&s.model_file))
+                    .with_context(|| format!("resuming from {}", s.model_file))?;
+                opt.load(&folder.dir.join(&s.optim_file))?;
+                eprintln!(
+                    "train-policy: resuming at update {} ({} frames) from {}",
+                    s.updates,
+                    s.frames,
+                    folder.dir.join(&s.model_file).display()
+                );
+                s
+            }
+            None => {
+                if let Some(init) = &cfg.train.init {
+                    let path = crate::paths::existing(init, "train.init weights")?;
+                    if cfg.net.aim.is_some() {
+                        // The initial weights may have no AIM: it starts from its seeded
+                        // initialisation and the LSTM's weights on F_a from zero.
+                        let new = crate::nn::io::load_into_widening(
+                            &vm,
+                            &path,
+                            "initial policy weights",
+                            "aim.",
+                            dev,
+                        )?;
+                        if !new.is_empty() {
+                            eprintln!(
+                                "train-policy: {} tensors not in the initial weights start fresh (the AIM; the LSTM's F_a inputs at zero)",
+                                new.len()
+                            );
+                        }
+                    } else {
+                        crate::nn::io::load_into(&vm, &path, "initial policy weights", dev)?;
+                    }
+                    eprintln!("train-policy: starting from {}", path.display());
+                }
+                TrainState::default()
+            }
+        };
+        Ok((Self { vm, net, opt }, state))
     }
-    let mut envs = Envs::new(
-        &set,
-        env_config,
-        n,
-        salt(Rng::derive(cfg.train.seed, 0x7a11 + state.updates).next_u64()),
-        vo,
-        sensors,
-    )?;
-    let expert = ShortestPathFollower::default();
-    let sensor = cfg.train.goal_sensor;
-    let mut rec = RecurrentState::zeros(&cfg.net, n, &dev)?;
-    let mut done_before = vec![true; n];
-    let mut storage = RolloutStorage::new(t_len, n, px);
-    if let Some(aim) = &net.aim {
-        storage = storage.with_aim(aim.place.len());
-    }
-    // DAgger's aggregated dataset, made when a phase first asks for one (memory only: a resumed
-    // run starts it empty), and the rollout a stored one is unpacked into.
-    let mut replay: Option<Replay> = None;
-    let mut replayed = RolloutStorage::new(t_len, n, px);
-    let mut finished: VecDeque<Finished> = VecDeque::new();
-    let total = cfg.total_frames();
-    let mut progress = Progress::resumed("frames", total as usize, state.frames as usize);
-    let run_start = Instant::now();
-    let elapsed0 = state.elapsed_s;
-    let mut window_start = (Instant::now(), state.frames);
-    // This worker's rollouts pre-empted in this process's life.
-    let (mut cut_rollouts, updates0) = (0u64, state.updates);
-    while state.frames < total {
-        let (phase, into) = cfg.phase_at(state.frames);
-        let share = lerp(phase.expert_share_start, phase.expert_share_end, into);
-        let lr = lerp(phase.lr, phase.lr_end, into);
-        let mut rng = Rng::new(salt(
-            Rng::derive(cfg.train.seed, 0xac7 + state.updates).next_u64(),
-        ));
-        let rollout_t0 = Instant::now();
-        storage.begin(rec.detach(), done_before.clone());
-        for t in 0..t_len {
+}
+
+/// The acting side of a run: the environments, the policy's recurrent state carried from step
+/// to step, the expert that labels every step, and the window of finished episodes.
+struct Actors<'a> {
+    envs: Envs<'a>,
+    expert: ShortestPathFollower,
+    sensor: GoalSensor,
+    rec: RecurrentState,
+    /// Whether each environment's last step ended its episode (its state resets at the next).
+    done_before: Vec<bool>,
+    finished: VecDeque<Finished>,
+    /// The policy's depth image, (height, width).
+    hw: (usize, usize),
+    dev: Device,
+}
+
+impl Actors<'_> {
+    /// One rollout into `storage` (begun by the caller): each step the policy acts (or, with
+    /// probability `share`, the expert: DAgger's beta) and every step stores the expert's
+    /// label, the action's log-probability, the critic's value, the reward and how the step
+    /// ended (a truncation keeps the critic's value of its cut-off observation). Stops early
+    /// where `cut(len)` says so. Returns the episodes finished.
+    fn collect(
+        &mut self,
+        net: &PolicyNet,
+        storage: &mut RolloutStorage,
+        share: f64,
+        rng: &mut Rng,
+        mut cut: impl FnMut(usize) -> Result<bool>,
+    ) -> Result<u64> {
+        let n = self.done_before.len();
+        let px = self.hw.0 * self.hw.1;
+        let all: Vec<usize> = (0..n).collect();
+        let mut episodes = 0;
+        for t in 0..storage.steps {
             let row = t * n;
-            let all: Vec<usize> = (0..n).collect();
             {
                 let (d, g, p) = (
                     &mut storage.depth[row * px..(row + n) * px],
                     &mut storage.goal[row * 3..(row + n) * 3],
                     &mut storage.prev_action[row..row + n],
                 );
-                observe(&envs, sensor, &all, d, g, p);
+                observe(&self.envs, self.sensor, &all, d, g, p);
             }
-            let resets: Vec<f32> = done_before.iter().map(|&b| b as u8 as f32).collect();
+            let resets: Vec<f32> = self.done_before.iter().map(|&b| b as u8 as f32).collect();
             let x = StepTensors::new(
                 storage.depth[row * px..(row + n) * px].to_vec(),
                 storage.goal[row * 3..(row + n) * 3].to_vec(),
                 storage.prev_action[row..row + n].to_vec(),
                 resets,
-                (camera.height, camera.width),
-                &dev,
+                self.hw,
+                &self.dev,
             )?;
-            let rows = aim_rows(&net, &envs, &all);
+            let rows = aim_rows(net, &self.envs, &all);
             if let (Some((c, p)), Some(a)) = (&rows, &net.aim) {
                 storage.collided[row..row + n].copy_from_slice(c);
                 let cells = a.place.len();
                 storage.start_place[row * cells..(row + n) * cells].copy_from_slice(p);
                 for i in 0..n {
                     // L_vc's targets: the VO-integrated pose, never the true one.
-                    let (pc, hc) = a.targets(goal_point(envs.vo_goal[i]), vo_yaw(&envs, i));
+                    let (pc, hc) =
+                        a.targets(goal_point(self.envs.vo_goal[i]), vo_yaw(&self.envs, i));
                     storage.place_target[row + i] = pc;
                     storage.head_target[row + i] = hc;
                 }
             }
-            let aim = rows.map(|(c, p)| aim_tensors(c, p, &dev)).transpose()?;
+            let aim = rows
+                .map(|(c, p)| aim_tensors(c, p, &self.dev))
+                .transpose()?;
             let mut input = x.input();
             input.aim = aim.as_ref().map(|(c, p)| AimInputs {
                 collided: c,
                 start_place: p,
             });
-            let o = net.forward(&input, &rec)?;
-            rec = o.state.detach();
+            let o = net.forward(&input, &self.rec)?;
+            self.rec = o.state.detach();
             let logits = o.logits.reshape((n, ()))?.to_vec2::<f32>()?;
             let values = o.values.flatten_all()?.to_vec1::<f32>()?;
             let mut actions = Vec::with_capacity(n);
             for i in 0..n {
-                let e = &envs.batch.envs[i];
+                let e = &self.envs.batch.envs[i];
                 let label =
-                    expert.next_action(e.geodesic_field(), &e.assets().world, &e.true_state());
+                    self.expert
+                        .next_action(e.geodesic_field(), &e.assets().world, &e.true_state());
                 let (mine, _) = choose(&logits[i], false, rng.uniform());
                 let act = if rng.bernoulli(share) {
                     label.id() as u32
                 } else {
                     mine
                 };
-                let lp = log_prob(&logits[i], act);
                 storage.actions[row + i] = act;
-                storage.log_probs[row + i] = lp;
+                storage.log_probs[row + i] = log_prob(&logits[i], act);
                 storage.values[row + i] = values[i];
                 storage.expert[row + i] = label.id() as u32;
                 actions.push(Action::from_id(act as u8).expect("an action id"));
             }
-            let outs = envs.step(&actions)?;
+            let outs = self.envs.step(&actions)?;
             let mut truncated = vec![];
             for (i, o) in outs.iter().enumerate() {
                 let o: &StepOutcome = o.as_ref().expect("every slot runs an episode");
                 storage.rewards[t][i] = o.reward;
                 storage.terminated[t][i] = o.terminated;
                 storage.truncated[t][i] = o.truncated;
-                envs.reward_sum[i] += o.reward;
+                self.envs.reward_sum[i] += o.reward;
                 if o.truncated {
                     truncated.push(i);
                 }
-                done_before[i] = o.done();
+                self.done_before[i] = o.done();
             }
             if !truncated.is_empty() {
                 // The value of the cut-off observation, before the environment restarts.
-                let v = step_values(&net, &envs, sensor, &truncated, &rec, &dev)?;
+                let v = step_values(
+                    net,
+                    &self.envs,
+                    self.sensor,
+                    &truncated,
+                    &self.rec,
+                    &self.dev,
+                )?;
                 for (k, &i) in truncated.iter().enumerate() {
                     storage.truncated_values[t][i] = v[k];
                 }
@@ -366,149 +535,170 @@ pub fn train_with(cfg: &TrainPolicyConfig, out: &Path, comm: &dyn Comm) -> Resul
             for (i, o) in outs.iter().enumerate() {
                 let o = o.as_ref().expect("every slot runs an episode");
                 if let Some(m) = o.metrics {
-                    finished.push_back(Finished {
-                        reward: envs.reward_sum[i],
+                    self.finished.push_back(Finished {
+                        reward: self.envs.reward_sum[i],
                         success: m.success,
                         spl: m.spl,
                         soft_spl: m.soft_spl,
                         distance: m.distance_to_goal_m,
                     });
-                    if finished.len() > WINDOW {
-                        finished.pop_front();
+                    if self.finished.len() > WINDOW {
+                        self.finished.pop_front();
                     }
-                    state.episodes += 1;
-                    envs.restart(i)?;
+                    episodes += 1;
+                    self.envs.restart(i)?;
                 }
             }
             storage.len += 1;
-            // DD-PPO: a straggler cuts its rollout once enough of the others are done.
-            if workers > 1
-                && super::dist::preempt(
-                    storage.len,
-                    t_len,
-                    comm.others_done(state.updates)?,
-                    workers,
-                    cfg.train.sync_frac,
-                )
-            {
+            if cut(storage.len)? {
                 break;
             }
         }
-        comm.announce_done(state.updates)?;
-        let len = storage.len;
-        cut_rollouts += (len < t_len) as u64;
-        // The bootstrap: the critic's value of the observation after the rollout (the state
-        // of environments that just restarted is reset inside the forward).
+        Ok(episodes)
+    }
+
+    /// The bootstrap: the critic's value of the observation after the rollout (the state of
+    /// environments that just restarted is reset inside the forward).
+    fn bootstrap(&self, net: &PolicyNet) -> Result<Vec<f32>> {
+        let n = self.done_before.len();
         let all: Vec<usize> = (0..n).collect();
-        let keep: Vec<f32> = done_before.iter().map(|&b| 1.0 - b as u8 as f32).collect();
-        let keep = Tensor::from_vec(keep, (n, 1), &dev)?;
-        let masked = rec.map(|t| t.broadcast_mul(&keep))?;
-        let last = step_values(&net, &envs, sensor, &all, &masked, &dev)?;
-        let values: Vec<Vec<f32>> = (0..len)
-            .map(|t| storage.values[t * n..(t + 1) * n].to_vec())
+        let keep: Vec<f32> = self
+            .done_before
+            .iter()
+            .map(|&b| 1.0 - b as u8 as f32)
             .collect();
-        let (advantages, returns) = gae(
-            &Rollout {
-                rewards: &storage.rewards[..len],
-                values: &values,
-                last_values: &last,
-                terminated: &storage.terminated[..len],
-                truncated: &storage.truncated[..len],
-                truncated_values: &storage.truncated_values[..len],
-            },
-            cfg.train.gamma,
-            cfg.train.gae_lambda,
-        );
-        let rollout_s = rollout_t0.elapsed().as_secs_f64();
-        let update_t0 = Instant::now();
-        let stats = update_dist(
-            &net,
-            &mut opt,
-            lr,
-            &phase.update,
-            &storage,
-            &Targets {
-                advantages,
-                returns,
-            },
-            &mut rng,
-            &dev,
-            comm,
-        )?;
-        if let Some(rc) = &phase.replay {
-            let buffer = match &mut replay {
-                Some(b) if b.capacity() == (rc.capacity_frames / (n * t_len)).max(1) => b,
-                _ => {
-                    let b = Replay::new(rc.capacity_frames, n * t_len);
-                    if rank == 0 {
-                        eprintln!(
+        let keep = Tensor::from_vec(keep, (n, 1), &self.dev)?;
+        let masked = self.rec.map(|t| t.broadcast_mul(&keep))?;
+        step_values(net, &self.envs, self.sensor, &all, &masked, &self.dev)
+    }
+}
+
+/// DAgger's aggregated dataset, made when a phase first asks for one (memory only: a resumed
+/// run starts it empty), and the rollout a stored one is unpacked into.
+struct Imitation {
+    replay: Option<Replay>,
+    replayed: RolloutStorage,
+    /// Whether this worker reports the replay's size (worker 0).
+    announce: bool,
+}
+
+impl Imitation {
+    /// Keeps `storage`'s rollout and learns by imitation from `rc.rollouts_per_update` past
+    /// ones drawn at random (each draw an all-reduced update).
+    #[allow(clippy::too_many_arguments)]
+    fn learn(
+        &mut self,
+        model: &mut Model,
+        phase: &Phase,
+        rc: &ReplayConfig,
+        lr: f64,
+        storage: &RolloutStorage,
+        rng: &mut Rng,
+        comm: &dyn Comm,
+    ) -> Result<()> {
+        let (n, t_len, px) = (storage.envs, storage.steps, storage.pixels);
+        let buffer = match &mut self.replay {
+            Some(b) if b.capacity() == (rc.capacity_frames / (n * t_len)).max(1) => b,
+            _ => {
+                let b = Replay::new(rc.capacity_frames, n * t_len);
+                if self.announce {
+                    eprintln!(
                         "train-policy: phase '{}' keeps up to {} rollouts ({} frames, {:.1} GB) for imitation",
                         phase.name,
                         b.capacity(),
                         b.capacity() * n * t_len,
                         (b.capacity() * n * t_len * px * 2) as f64 / 1e9
                     );
-                    }
-                    replay.insert(b)
                 }
-            };
-            // The replay keeps whole rollouts only (a pre-empted one is not kept).
-            if len == t_len {
-                buffer.push(&storage);
+                self.replay.insert(b)
             }
-            let imitation_only = super::update::UpdateConfig {
-                epochs: 1,
-                ppo_weight: 0.0,
-                value_coef: 0.0,
-                entropy_coef: 0.0,
-                ..phase.update.clone()
-            };
-            let zeros = Targets {
-                advantages: vec![vec![0.0; n]; t_len],
-                returns: vec![vec![0.0; n]; t_len],
-            };
-            // Every worker draws as many (each draw is an all-reduced update), none from an
-            // empty replay.
-            let draws = match comm.sum_u64(buffer.is_empty() as u64)? {
-                0 => rc.rollouts_per_update,
-                _ => 0,
-            };
-            for _ in 0..draws {
-                buffer.draw_into(&mut rng, &mut replayed);
-                update_dist(
-                    &net,
-                    &mut opt,
-                    lr,
-                    &imitation_only,
-                    &replayed,
-                    &zeros,
-                    &mut rng,
-                    &dev,
-                    comm,
-                )?;
-            }
+        };
+        // The replay keeps whole rollouts only (a pre-empted one is not kept).
+        if storage.len == t_len {
+            buffer.push(storage);
         }
-        let times = (rollout_s, update_t0.elapsed().as_secs_f64());
-        comm.finish_round(state.updates)?;
-        state.frames += comm.sum_u64((n * len) as u64)?;
-        state.updates += 1;
-        let (w0, f0) = window_start;
-        let fps = (state.frames - f0) as f64 / w0.elapsed().as_secs_f64().max(1e-9);
-        window_start = (Instant::now(), state.frames);
-        let line = row_line(
-            &state,
-            &phase.name,
-            share,
-            lr,
-            &finished,
-            &stats,
-            fps,
-            times,
-        );
-        writeln!(csv, "{line}")?;
+        let imitation_only = super::update::UpdateConfig {
+            epochs: 1,
+            ppo_weight: 0.0,
+            value_coef: 0.0,
+            entropy_coef: 0.0,
+            ..phase.update.clone()
+        };
+        let zeros = Targets {
+            advantages: vec![vec![0.0; n]; t_len],
+            returns: vec![vec![0.0; n]; t_len],
+        };
+        // Every worker draws as many (each draw is an all-reduced update), none from an
+        // empty replay.
+        let draws = match comm.sum_u64(buffer.is_empty() as u64)? {
+            0 => rc.rollouts_per_update,
+            _ => 0,
+        };
+        for _ in 0..draws {
+            buffer.draw_into(rng, &mut self.replayed);
+            update_dist(
+                &model.net,
+                &mut model.opt,
+                lr,
+                &imitation_only,
+                &self.replayed,
+                &zeros,
+                rng,
+                &Device::Cpu,
+                comm,
+            )?;
+        }
+        Ok(())
+    }
+}
+
+/// The run's log: `train.csv` (rewritten from the rows kept up to the resumed update), the
+/// rows for the curves, and the progress line.
+struct Log {
+    csv: std::fs::File,
+    rows: Vec<Row>,
+    progress: Progress,
+    /// The frames/s window: since the last row.
+    window_start: (Instant, u64),
+}
+
+impl Log {
+    fn open(folder: &Folder, state: &TrainState, total: u64) -> Result<Self> {
+        let csv_path = folder.dir.join("train.csv");
+        let rows = read_rows(&csv_path, state.updates)?;
+        let mut csv = std::fs::File::create(&csv_path)?;
+        writeln!(csv, "{CSV_HEADER}")?;
+        for r in &rows {
+            writeln!(csv, "{}", r.line)?;
+        }
         csv.flush()?;
+        Ok(Self {
+            csv,
+            rows,
+            progress: Progress::resumed("frames", total as usize, state.frames as usize),
+            window_start: (Instant::now(), state.frames),
+        })
+    }
+
+    /// One update's row: `(share, lr)` the phase's schedule at it, `times` its rollout and
+    /// update seconds.
+    fn record(
+        &mut self,
+        state: &TrainState,
+        phase: &Phase,
+        (share, lr): (f64, f64),
+        finished: &VecDeque<Finished>,
+        stats: &UpdateStats,
+        times: (f64, f64),
+    ) -> Result<()> {
+        let (w0, f0) = self.window_start;
+        let fps = (state.frames - f0) as f64 / w0.elapsed().as_secs_f64().max(1e-9);
+        self.window_start = (Instant::now(), state.frames);
+        let line = row_line(state, &phase.name, share, lr, finished, stats, fps, times);
+        writeln!(self.csv, "{line}")?;
+        self.csv.flush()?;
         let row = Row::parse(&line)?;
-        progress.set_message(format!(
+        self.progress.set_message(format!(
             "{} | reward {:.2} SR {:.0}% SPL {:.2} | {:.0} frames/s",
             phase.name,
             row.reward,
@@ -516,46 +706,10 @@ pub fn train_with(cfg: &TrainPolicyConfig, out: &Path, comm: &dyn Comm) -> Resul
             row.spl,
             fps
         ));
-        progress.update(state.frames as usize);
-        rows.push(row);
-        let phase_over = state.frames >= total || cfg.phase_at(state.frames).0.name != phase.name;
-        if phase_over {
-            // Each phase's final weights stay (the checkpoints replace each other).
-            let keep = folder.dir.join(format!("phase-{}.safetensors", phase.name));
-            vm.save(&keep)?;
-        }
-        if phase_over || state.updates % cfg.train.checkpoint_every as u64 == 0 {
-            state.elapsed_s = elapsed0 + run_start.elapsed().as_secs_f64();
-            folder.checkpoint(&vm, &opt, &mut state)?;
-            let meta = PolicyMeta {
-                frames: meta.frames + state.frames,
-                ..meta.clone()
-            };
-            crate::dataset::format::write_atomic(
-                &folder.dir.join("policy.json"),
-                serde_json::to_string_pretty(&meta)?.as_bytes(),
-            )?;
-            plot_curves(&rows, WINDOW, &folder.dir.join("curves.png")).ok();
-        }
+        self.progress.update(state.frames as usize);
+        self.rows.push(row);
+        Ok(())
     }
-    progress.finish(state.frames as usize);
-    if workers > 1 {
-        super::dist::check_workers_agree(&vm, comm)?;
-        let cut = comm.sum_u64(cut_rollouts)?;
-        if rank == 0 {
-            eprintln!("train-policy: the {workers} workers' weights agree");
-            eprintln!(
-                "train-policy: {cut} of {} rollouts cut short by DD-PPO's pre-emption (sync_frac {})",
-                (state.updates - updates0) * workers as u64,
-                cfg.train.sync_frac
-            );
-        }
-    }
-    std::fs::copy(
-        folder.dir.join(&state.model_file),
-        folder.dir.join("model.safetensors"),
-    )?;
-    Ok(state)
 }
 
 /// The log-probability of action `a` under `logits`.
