@@ -169,7 +169,8 @@ fn a_killed_run_resumes_and_its_folder_evaluates_deterministically() {
             "{}",
             String::from_utf8_lossy(&out.stderr)
         );
-        assert!(stdout.starts_with("eval val oracle: SR "), "{stdout}");
+        // A GPS+compass run folder is named for its sensor, not as the shipped oracle.
+        assert!(stdout.starts_with("eval val gps-compass: SR "), "{stdout}");
         std::fs::read(o.join("episodes.csv")).unwrap()
     };
     assert_eq!(eval("a"), eval("b"));

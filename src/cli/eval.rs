@@ -146,7 +146,14 @@ fn make_agent(a: &Args) -> Result<(Box<dyn Agent>, Option<String>)> {
             (dir, goal)
         }
     };
-    let policy = PolicyAgent::load(&dir, "oracle", a.deterministic)?;
+    // `oracle` is the shipped GPS+compass baseline; another folder trained on the true pose is
+    // named for its goal sensor, so an evaluation line never passes it off as the shipped one.
+    let base_name = if a.agent == "oracle" || a.agent == "dropin" {
+        "oracle"
+    } else {
+        "gps-compass"
+    };
+    let policy = PolicyAgent::load(&dir, base_name, a.deterministic)?;
     let trained_on_vo = default_goal == GoalArg::Vo && a.agent != "dropin";
     match a.goal.unwrap_or(default_goal) {
         GoalArg::GpsCompass if default_goal == GoalArg::GpsCompass => Ok((Box::new(policy), None)),
