@@ -30,16 +30,23 @@ pub enum HeadingArg {
     /// The integrated yaw pinned to the start frame's walls (`vo::heading`: the Manhattan-world
     /// prior of indoor scenes, from the depth image; no pose label).
     Walls,
+    /// EXPERIMENT: the walls weighed by their measured precision against the refined VO step
+    /// (`HeadingConfig::filtered`, for noisy depth; on rendered depth the same as `walls`).
+    Filtered,
 }
 
 impl HeadingArg {
     pub fn config(self) -> Option<HeadingConfig> {
-        (self == HeadingArg::Walls).then(HeadingConfig::default)
+        match self {
+            HeadingArg::Vo => None,
+            HeadingArg::Walls => Some(HeadingConfig::default()),
+            HeadingArg::Filtered => Some(HeadingConfig::filtered()),
+        }
     }
 
     /// The zero-motion test of the pinned steps (only with the walls, and unless `off`).
     pub fn standing(self, off: bool) -> Option<Standing> {
-        (self == HeadingArg::Walls && !off).then(Standing::default)
+        (self != HeadingArg::Vo && !off).then(Standing::default)
     }
 
     /// What holds the heading (and whether the zero-motion test runs), for reports.
@@ -48,6 +55,10 @@ impl HeadingArg {
             (HeadingArg::Vo, _) => "",
             (HeadingArg::Walls, false) => ", heading pinned to the walls",
             (HeadingArg::Walls, true) => ", heading pinned to the walls, zero-motion test",
+            (HeadingArg::Filtered, false) => ", heading filtered against the walls",
+            (HeadingArg::Filtered, true) => {
+                ", heading filtered against the walls, zero-motion test"
+            }
         }
     }
 }

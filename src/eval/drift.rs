@@ -250,13 +250,21 @@ impl Agent for DeadReckoning<'_> {
             // The network's yaw picks the walls' branch; where the walls pin the step's yaw,
             // the refinement solves the translation alone.
             let net = v.network(&pairs_only)?;
+            let noisy: Vec<bool> = pairs
+                .iter()
+                .map(|(i, _)| {
+                    let t = self.slots[*i].as_ref().expect("paired");
+                    t.heading.noisy(wall(*i))
+                })
+                .collect();
+            let predicted = v.yaw_predictions(&pairs_only, &net, &noisy);
             let priors: Vec<StepPrior> = pairs
                 .iter()
-                .zip(&net)
-                .map(|((i, _), n)| {
+                .zip(predicted)
+                .map(|((i, _), dyaw)| {
                     let t = self.slots[*i].as_mut().expect("paired");
                     let prev_yaw = t.estimated.last().expect("a start pose").yaw;
-                    let yaw = t.heading.step_yaw(prev_yaw, n.dyaw, wall(*i));
+                    let yaw = t.heading.step_yaw(prev_yaw, dyaw, wall(*i));
                     let p = &obs[*i].proprio;
                     StepPrior::new(yaw, p.prev_action, p.collided)
                 })

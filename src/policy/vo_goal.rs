@@ -42,6 +42,12 @@ impl DeadReckonedGoal {
         self.heading.start(wall);
     }
 
+    /// Whether this frame's walls are too noisy to pin the yaw outright
+    /// ([`ManhattanHeading::noisy`]): the step's prediction should then be the refined yaw.
+    pub fn noisy(&self, wall: Option<WallDirection>) -> bool {
+        self.heading.noisy(wall)
+    }
+
     /// The next step's yaw change pinned to its frame's walls, from the estimator's
     /// `predicted_dyaw` (None: the walls give nothing).
     pub fn pin_step(&mut self, predicted_dyaw: f32, wall: Option<WallDirection>) -> Option<f32> {
@@ -145,9 +151,14 @@ impl VoGoalSensor {
         // The network's yaw picks the walls' branch; where the walls pin the step's yaw, the
         // refinement solves the translation alone.
         let net = odo.network(&pairs)?;
+        let noisy: Vec<bool> = with_prev
+            .iter()
+            .map(|&i| self.slots[i].goal.noisy(walls[i]))
+            .collect();
+        let predicted = odo.yaw_predictions(&pairs, &net, &noisy);
         let mut priors = Vec::with_capacity(pairs.len());
-        for (&i, n) in with_prev.iter().zip(&net) {
-            let yaw = self.slots[i].goal.pin_step(n.dyaw, walls[i]);
+        for (&i, dyaw) in with_prev.iter().zip(predicted) {
+            let yaw = self.slots[i].goal.pin_step(dyaw, walls[i]);
             let p = &proprio[i];
             priors.push(StepPrior::new(yaw, p.prev_action, p.collided));
         }

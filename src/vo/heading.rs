@@ -12,6 +12,10 @@
 //! ICRA 2018; the Manhattan world of Coughlan and Yuille, ICCV 1999), here with the
 //! vertical known (the camera is level on a wheeled robot).
 //!
+//! With a noisy depth sensor (Redwood's: each frame's walls off by about a degree) the pin
+//! becomes a filter ([`ManhattanHeading`]): the walls are weighed against the refined VO step
+//! by their measured precision, and later frames refine the start frame's reference.
+//!
 //! Nothing here reads a pose: the inputs are depth images and the VO's own estimates. Scenes
 //! whose walls are not at right angles fail the measurement's checks (too little support on
 //! one direction pair) or the gate against the VO's prediction, and the VO's yaw is kept.
@@ -31,6 +35,9 @@ pub struct WallDirection {
     /// The share of the image's pixels whose normal agrees with `angle` (within the inlier
     /// band).
     pub support: f32,
+    /// The spread of the inliers' normals about `angle` (radians of wall yaw, their
+    /// standard deviation): how well the frame's normals agree.
+    pub spread: f32,
 }
 
 /// How the wall direction is measured and used.
@@ -56,6 +63,22 @@ pub struct HeadingConfig {
     /// leave it as it was (mean final error 0.067 m against 0.066 m, 100% within 0.36 m).
     /// Unscaled, three pixels at 32 px lose the walls of a small room's views.
     pub normal_step_px: usize,
+    /// The variance (rad^2) the yaw gains per step between measurements: the error of a
+    /// refined VO step's yaw (under Redwood depth noise about 0.011 rad mean absolute, on
+    /// clean depth 0.006; `ManhattanHeading`).
+    pub step_var: f32,
+    /// 0 (the default): every wall measurement is taken as exact and pins the yaw. Above 0
+    /// (`filtered`: 16), a frame's wall measurement has standard deviation
+    /// `noise_gain * s^2 / support`, s the
+    /// median spread of the episode's measurements so far (the sensor's noise: about 0.0024
+    /// rad on rendered depth, 0.013 under Redwood's), `support` the frame's. Fitted on the
+    /// expert-driven first 100 val episodes, where the frames' errors (against the truth)
+    /// fall as 1 / support: rms 0.047 rad at support 0.065, 0.0097 at 0.35 under Redwood;
+    /// 0.0006 and 0.0002 on clean depth.
+    pub noise_gain: f32,
+    /// Measurements more precise than this (standard deviation, rad) pin the yaw outright;
+    /// less precise ones are worth a refined yaw prediction ([`ManhattanHeading::noisy`]).
+    pub precise_rad: f32,
 }
 
 impl HeadingConfig {
@@ -74,6 +97,25 @@ impl Default for HeadingConfig {
             min_support: 0.05,
             gate_rad: 0.5,
             normal_step_px: 3,
+            step_var: 1e-4,
+            noise_gain: 0.0,
+            precise_rad: 2e-3,
+        }
+    }
+}
+
+impl HeadingConfig {
+    /// The walls weighed by their measured precision ([`ManhattanHeading`]'s filter), for a
+    /// noisy depth sensor. EXPERIMENT, not the default: under Redwood depth noise it halves
+    /// the per-step error of the expert-driven VO (first 100 val episodes: 2.44 cm / 0.0108 rad
+    /// against 4.10 cm / 0.0200) but not its final error (0.272 m mean against 0.266), which a
+    /// forward under-estimate (+0.44 cm a forward step) dominates, and the navigation of the
+    /// first 142 val episodes under Redwood ties (38.0% against 38.7%), at about twice the VO's
+    /// time (a free refinement before the pinned one).
+    pub fn filtered() -> Self {
+        Self {
+            noise_gain: 16.0,
+            ..Self::default()
         }
     }
 }
@@ -152,32 +194,50 @@ pub fn wall_direction(
     // The circular mean of the inliers around the peak.
     let band = 4.0 * cfg.inlier_rad;
     let (mut s, mut c, mut n) = (0f64, 0f64, 0usize);
+    let mut inliers = Vec::with_capacity(votes.len());
     for &phi in &votes {
         let d = wrap_angle(phi - centre);
         if d.abs() <= band {
             s += (d as f64).sin();
             c += (d as f64).cos();
             n += 1;
+            inliers.push(d);
         }
     }
     let support = n as f32 / (width * height) as f32;
     if n == 0 || support < cfg.min_support {
         return None;
     }
-    let phi = wrap_angle(centre + s.atan2(c) as f32);
+    let mean = s.atan2(c) as f32;
+    let var = inliers.iter().map(|&d| (d - mean).powi(2)).sum::<f32>() / n as f32;
+    let phi = wrap_angle(centre + mean);
     Some(WallDirection {
         angle: wrap_quarter(phi / 4.0),
         support,
+        spread: var.sqrt() / 4.0,
     })
 }
 
 /// One episode's heading: the VO's integrated yaw, pinned to the start frame's walls whenever
 /// a frame measures them.
-#[derive(Clone, Copy, Debug, Default, PartialEq)]
+///
+/// A Kalman filter over two angles: the walls' direction in the start frame (`reference`,
+/// modulo 90 degrees, set by the first measurement) and the current yaw. Between frames the
+/// yaw moves by the estimator's step (its variance grows by `step_var`); a frame's walls
+/// measure `reference - yaw` with the variance of [`HeadingConfig::noise_gain`]. On rendered
+/// depth a measurement's error (about 1e-4 rad) is far below a step's, and the filter pins the
+/// yaw to the walls outright, as a plain pin would; under a noisy sensor (Redwood: about 0.02
+/// rad a frame) it weighs the walls against the refined VO step, and the reference itself is
+/// refined by later frames instead of keeping the first frame's error all episode long.
+#[derive(Clone, Debug, Default, PartialEq)]
 pub struct ManhattanHeading {
     cfg: HeadingConfig,
     /// The walls' start-frame direction, modulo 90 degrees (set by the first measurement).
     reference: Option<f32>,
+    /// The covariance of (reference, yaw).
+    cov: [[f32; 2]; 2],
+    /// The spreads of the episode's measurements so far (the sensor's noise level).
+    spreads: Vec<f32>,
     /// Measurements used so far.
     pub used: usize,
 }
@@ -196,6 +256,23 @@ impl ManhattanHeading {
         self.correct(0.0, wall);
     }
 
+    /// The standard deviation (rad) of a measurement `wall` (None without one), the
+    /// episode's spreads so far and this frame's taken as the sensor's noise.
+    fn measurement_sd(&self, wall: Option<WallDirection>) -> Option<f32> {
+        let w = wall?;
+        let mut s: Vec<f32> = self.spreads.iter().copied().chain([w.spread]).collect();
+        let mid = s.len() / 2;
+        let (_, median, _) = s.select_nth_unstable_by(mid, f32::total_cmp);
+        Some(self.cfg.noise_gain * *median * *median / w.support.max(1e-3))
+    }
+
+    /// Whether the walls of this frame, if measured, are too noisy to pin the yaw outright: the
+    /// step's prediction then matters and should be the refined VO's yaw, not the network's.
+    pub fn noisy(&self, wall: Option<WallDirection>) -> bool {
+        self.measurement_sd(wall)
+            .is_some_and(|sd| sd > self.cfg.precise_rad)
+    }
+
     /// A step's yaw change pinned to the walls: `prev_yaw` is the earlier frame's (pinned)
     /// start-relative yaw, `predicted_dyaw` the estimator's yaw change, `wall` the later
     /// frame's walls. None when the walls give nothing (the estimator's yaw stands).
@@ -205,26 +282,55 @@ impl ManhattanHeading {
         predicted_dyaw: f32,
         wall: Option<WallDirection>,
     ) -> Option<f32> {
+        self.cov[1][1] += self.cfg.step_var;
         let pinned = self.correct(prev_yaw + predicted_dyaw, wall)?;
         Some(wrap_angle(pinned - prev_yaw))
     }
 
-    /// The pinned yaw of a frame whose dead-reckoned (start-relative) yaw is `yaw` and whose
+    /// The filtered yaw of a frame whose predicted (start-relative) yaw is `yaw` and whose
     /// walls were measured as `wall`; None when there is no measurement, it is the first
     /// (the reference is set), or it is further than the gate from `yaw`.
     pub fn correct(&mut self, yaw: f32, wall: Option<WallDirection>) -> Option<f32> {
-        let cfg = &self.cfg;
+        let r_sd = self.measurement_sd(wall)?;
         let w = wall?;
-        let Some(r) = self.reference else {
+        self.spreads.push(w.spread);
+        let r_var = r_sd * r_sd;
+        let p = self.cov;
+        let Some(alpha) = self.reference else {
+            // reference = yaw + angle: its variance is the yaw's plus the measurement's.
             self.reference = Some(wrap_quarter(yaw + w.angle));
+            self.cov = [[p[1][1] + r_var, p[1][1]], [p[1][1], p[1][1]]];
             return None;
         };
-        let d = wrap_quarter(r - w.angle - yaw);
-        if d.abs() > cfg.gate_rad {
+        if r_var == 0.0 {
+            // Exact walls (`noise_gain` 0): the plain pin.
+            let d = wrap_quarter(alpha - w.angle - yaw);
+            if d.abs() > self.cfg.gate_rad {
+                return None;
+            }
+            self.used += 1;
+            return Some(wrap_angle(yaw + d));
+        }
+        // The innovation: the walls measured against the walls predicted (reference - yaw).
+        let y = wrap_quarter(w.angle - (alpha - yaw));
+        if y.abs() > self.cfg.gate_rad {
             return None;
         }
         self.used += 1;
-        Some(wrap_angle(yaw + d))
+        // H = [1, -1]: S = H P H^T + R, K = P H^T / S.
+        let s = p[0][0] + p[1][1] - 2.0 * p[0][1] + r_var;
+        if s <= 1e-12 {
+            // Nothing uncertain: the walls pin the yaw.
+            return Some(wrap_angle(yaw - y));
+        }
+        let k = [(p[0][0] - p[0][1]) / s, (p[1][0] - p[1][1]) / s];
+        let h = [p[0][0] - p[1][0], p[0][1] - p[1][1]];
+        self.cov = [
+            [p[0][0] - k[0] * h[0], p[0][1] - k[0] * h[1]],
+            [p[1][0] - k[1] * h[0], p[1][1] - k[1] * h[1]],
+        ];
+        self.reference = Some(wrap_quarter(alpha + k[0] * y));
+        Some(wrap_angle(yaw + k[1] * y))
     }
 }
 
@@ -359,6 +465,7 @@ mod tests {
             Some(WallDirection {
                 angle: wrap_quarter(a),
                 support: 1.0,
+                spread: 0.0,
             })
         };
         // Start: walls seen at 0.2 rad, yaw 0.
@@ -376,5 +483,73 @@ mod tests {
         assert_eq!(hd.correct(0.5, wall(0.2 - 0.5 - 0.6)), None);
         assert_eq!(hd.correct(0.5, None), None);
         assert_eq!(hd.used, 3);
+    }
+
+    #[test]
+    fn noisy_walls_are_weighed_against_the_step_and_refine_the_reference() {
+        // An episode of turns and straight runs; the walls (start-frame direction 0.3) are
+        // measured with 0.02 rad of noise (Redwood-like: spread 0.0158 at support 0.2), the
+        // step's yaw predicted with 0.01 rad (a refined VO step's).
+        let wall = |angle: f32, spread: f32| WallDirection {
+            angle: wrap_quarter(angle),
+            support: 0.2,
+            spread,
+        };
+        let cfg = HeadingConfig::filtered();
+        let mut rng = sim::rng::Rng::new(3);
+        let (mut filt_err, mut pin_err, mut filt_final, mut pin_final) = (0.0, 0.0, 0.0, 0.0);
+        for _episode in 0..20 {
+            let mut filt = ManhattanHeading::new(cfg);
+            let mut pin = ManhattanHeading::new(HeadingConfig {
+                // Measurements taken as exact: the plain pin.
+                noise_gain: 0.0,
+                ..cfg
+            });
+            let (mut truth, mut yf, mut yp) = (0.0f32, 0.0f32, 0.0f32);
+            let w0 = wall(0.3 + 0.02 * rng.normal() as f32, 0.0158);
+            assert!(filt.noisy(Some(w0)));
+            assert!(!pin.noisy(Some(w0)));
+            filt.start(Some(w0));
+            pin.start(Some(w0));
+            for k in 0..80 {
+                let d = if k % 5 == 0 { 0.17 } else { 0.0 };
+                truth += d;
+                let pred = d + 0.01 * rng.normal() as f32;
+                let w = wall(0.3 - truth + 0.02 * rng.normal() as f32, 0.0158);
+                let df = filt.step_yaw(yf, pred, Some(w)).unwrap_or(pred);
+                let dp = pin.step_yaw(yp, pred, Some(w)).unwrap_or(pred);
+                filt_err += (df - d).abs();
+                pin_err += (dp - d).abs();
+                yf += df;
+                yp += dp;
+            }
+            filt_final += (yf - truth).abs();
+            pin_final += (yp - truth).abs();
+        }
+        // Per step: the pin carries two frames' noise (about 0.023 rad), the filter about the
+        // prediction's; at the end the filter's reference has averaged many frames.
+        assert!(filt_err < 0.6 * pin_err, "{filt_err} vs {pin_err}");
+        assert!(filt_final < 0.8 * pin_final, "{filt_final} vs {pin_final}");
+    }
+
+    #[test]
+    fn rendered_depth_walls_pin_outright() {
+        let hd = ManhattanHeading::new(HeadingConfig::filtered());
+        // The spread of rendered depth's normals (about 0.0024 rad) at a third of the image.
+        let w = WallDirection {
+            angle: 0.1,
+            support: 0.3,
+            spread: 0.0024,
+        };
+        assert!(!hd.noisy(Some(w)));
+        assert!(!hd.noisy(None));
+        let redwood = WallDirection {
+            spread: 0.0126,
+            support: 0.2,
+            ..w
+        };
+        assert!(hd.noisy(Some(redwood)));
+        // The default takes every measurement as exact.
+        assert!(!ManhattanHeading::default().noisy(Some(redwood)));
     }
 }

@@ -202,6 +202,30 @@ impl Odometry {
         Ok(rows.iter().map(|r| motion_of(*r)).collect())
     }
 
+    /// The yaw change each pair's walls' heading filters with ([`ManhattanHeading`]): the
+    /// network's where the walls pin the yaw outright, the free refinement's where `noisy[i]`
+    /// (the walls too noisy to pin it: the refined yaw is about five times the network's
+    /// precision under Redwood depth noise, 0.011 against 0.049 rad a step).
+    pub fn yaw_predictions(
+        &self,
+        pairs: &[(&[f32], &[f32])],
+        net: &[Motion],
+        noisy: &[bool],
+    ) -> Vec<f32> {
+        let pick: Vec<usize> = (0..pairs.len()).filter(|&i| noisy[i]).collect();
+        let mut out: Vec<f32> = net.iter().map(|n| n.dyaw).collect();
+        if pick.is_empty() {
+            return out;
+        }
+        let sub: Vec<_> = pick.iter().map(|&i| pairs[i]).collect();
+        let sub_net: Vec<_> = pick.iter().map(|&i| net[i]).collect();
+        let free = self.refine(&sub, &sub_net, &vec![StepPrior::default(); sub.len()]);
+        for (&i, m) in pick.iter().zip(free) {
+            out[i] = m.dyaw;
+        }
+        out
+    }
+
     /// The refinement of each pair's network estimate `net[i]` (returned as is without one).
     /// Where `priors[i].yaw` is Some, the step's yaw is held there (known from the walls) and
     /// only the translation is refined: from the network's estimate alone, over two pyramid

@@ -121,13 +121,23 @@ pub fn run(a: &Args) -> Result<()> {
                 .collect()
         };
         let net = o.network(&pairs)?;
-        let priors: Vec<StepPrior> = net
-            .iter()
-            .enumerate()
-            .map(|(i, n)| {
+        let mut headings: Vec<_> = (0..a.envs)
+            .map(|i| {
                 let mut h = o.episode_heading();
                 h.start(walls_before[i]);
-                let yaw = h.step_yaw(0.0, n.dyaw, walls_after[i]);
+                h
+            })
+            .collect();
+        // `filtered` on noisy walls: a free refinement predicts the step's yaw first.
+        let noisy: Vec<bool> = (0..a.envs)
+            .map(|i| headings[i].noisy(walls_after[i]))
+            .collect();
+        let predicted = o.yaw_predictions(&pairs, &net, &noisy);
+        let priors: Vec<StepPrior> = predicted
+            .iter()
+            .enumerate()
+            .map(|(i, &dyaw)| {
+                let yaw = headings[i].step_yaw(0.0, dyaw, walls_after[i]);
                 StepPrior::new(yaw, Some(Action::MoveForward), collided[i])
             })
             .collect();
