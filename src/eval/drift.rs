@@ -7,7 +7,7 @@
 use super::agent::{Agent, ExpertAgent, Observation};
 use crate::se2::{wrap_angle, Motion, Pose2};
 use crate::vo::heading::{wall_direction, HeadingConfig, ManhattanHeading};
-use crate::vo::odometry::{Odometry, StepPrior};
+use crate::vo::odometry::{HeadingStep, Odometry};
 use rayon::prelude::*;
 use sim::agent::{Action, AgentState};
 use sim::env::NavEnv;
@@ -247,29 +247,25 @@ impl Agent for DeadReckoning<'_> {
                 .map(|(i, prev)| (*i, (&prev[..], cues[*i].as_deref().expect("filtered"))))
                 .collect();
             let pairs_only: Vec<_> = pairs.iter().map(|p| p.1).collect();
-            // The network's yaw picks the walls' branch; where the walls pin the step's yaw,
-            // the refinement solves the translation alone.
-            let net = v.network(&pairs_only)?;
-            let noisy: Vec<bool> = pairs
-                .iter()
-                .map(|(i, _)| {
-                    let t = self.slots[*i].as_ref().expect("paired");
-                    t.heading.noisy(wall(*i))
+            let mut steps: Vec<HeadingStep> = self
+                .slots
+                .iter_mut()
+                .enumerate()
+                .filter(|(i, _)| pairs.iter().any(|(j, _)| j == i))
+                .map(|(i, t)| {
+                    let t = t.as_mut().expect("paired");
+                    let p = &obs[i].proprio;
+                    HeadingStep {
+                        prev_yaw: t.estimated.last().expect("a start pose").yaw,
+                        heading: &mut t.heading,
+                        wall: wall(i),
+                        action: p.prev_action,
+                        collided: p.collided,
+                    }
                 })
                 .collect();
-            let predicted = v.yaw_predictions(&pairs_only, &net, &noisy);
-            let priors: Vec<StepPrior> = pairs
-                .iter()
-                .zip(predicted)
-                .map(|((i, _), dyaw)| {
-                    let t = self.slots[*i].as_mut().expect("paired");
-                    let prev_yaw = t.estimated.last().expect("a start pose").yaw;
-                    let yaw = t.heading.step_yaw(prev_yaw, dyaw, wall(*i));
-                    let p = &obs[*i].proprio;
-                    StepPrior::new(yaw, p.prev_action, p.collided)
-                })
-                .collect();
-            for ((i, _), m) in pairs.iter().zip(v.refine(&pairs_only, &net, &priors)) {
+            let motions = v.heading_motions(&pairs_only, &mut steps)?;
+            for ((i, _), m) in pairs.iter().zip(motions) {
                 vo.insert(*i, m);
             }
         }

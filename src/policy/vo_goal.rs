@@ -6,7 +6,7 @@
 use crate::eval::drift::goal_point;
 use crate::se2::{Motion, Pose2};
 use crate::vo::heading::{ManhattanHeading, WallDirection};
-use crate::vo::odometry::{Odometry, StepPrior};
+use crate::vo::odometry::{HeadingStep, Odometry};
 use anyhow::Result;
 use rayon::prelude::*;
 use sim::env::Proprio;
@@ -42,16 +42,16 @@ impl DeadReckonedGoal {
         self.heading.start(wall);
     }
 
-    /// Whether this frame's walls are too noisy to pin the yaw outright
-    /// ([`ManhattanHeading::noisy`]): the step's prediction should then be the refined yaw.
-    pub fn noisy(&self, wall: Option<WallDirection>) -> bool {
-        self.heading.noisy(wall)
-    }
-
-    /// The next step's yaw change pinned to its frame's walls, from the estimator's
-    /// `predicted_dyaw` (None: the walls give nothing).
-    pub fn pin_step(&mut self, predicted_dyaw: f32, wall: Option<WallDirection>) -> Option<f32> {
-        self.heading.step_yaw(self.pose.yaw, predicted_dyaw, wall)
+    /// The next step's part in [`Odometry::heading_motions`]: this episode's heading at the
+    /// current yaw, the next frame's walls and the proprioception `p` of the step into it.
+    pub fn heading_step(&mut self, wall: Option<WallDirection>, p: &Proprio) -> HeadingStep<'_> {
+        HeadingStep {
+            prev_yaw: self.pose.yaw,
+            heading: &mut self.heading,
+            wall,
+            action: p.prev_action,
+            collided: p.collided,
+        }
     }
 
     /// The pointgoal relative to the estimated pose: `start_pointgoal` is read once, at the first
@@ -148,21 +148,14 @@ impl VoGoalSensor {
             .zip(&prevs)
             .map(|(&i, prev)| (&prev[..], cues[i].as_deref().expect("active")))
             .collect();
-        // The network's yaw picks the walls' branch; where the walls pin the step's yaw, the
-        // refinement solves the translation alone.
-        let net = odo.network(&pairs)?;
-        let noisy: Vec<bool> = with_prev
-            .iter()
-            .map(|&i| self.slots[i].goal.noisy(walls[i]))
+        let mut steps: Vec<HeadingStep> = self
+            .slots
+            .iter_mut()
+            .enumerate()
+            .filter(|(i, _)| with_prev.contains(i))
+            .map(|(i, s)| s.goal.heading_step(walls[i], &proprio[i]))
             .collect();
-        let predicted = odo.yaw_predictions(&pairs, &net, &noisy);
-        let mut priors = Vec::with_capacity(pairs.len());
-        for (&i, dyaw) in with_prev.iter().zip(predicted) {
-            let yaw = self.slots[i].goal.pin_step(dyaw, walls[i]);
-            let p = &proprio[i];
-            priors.push(StepPrior::new(yaw, p.prev_action, p.collided));
-        }
-        let motions = odo.refine(&pairs, &net, &priors);
+        let motions = odo.heading_motions(&pairs, &mut steps)?;
         let mut motion_of = vec![None; n];
         for (&i, m) in with_prev.iter().zip(motions) {
             motion_of[i] = Some(m);

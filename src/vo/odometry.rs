@@ -61,6 +61,17 @@ impl StepPrior {
     }
 }
 
+/// One pair's part in [`Odometry::heading_motions`]: its episode's heading, the yaw the
+/// earlier frame was dead-reckoned at, the later frame's walls, and the agent's own
+/// proprioception of the step (the action into the later frame, its collision bit).
+pub struct HeadingStep<'a> {
+    pub heading: &'a mut ManhattanHeading,
+    pub prev_yaw: f32,
+    pub wall: Option<WallDirection>,
+    pub action: Option<sim::agent::Action>,
+    pub collided: bool,
+}
+
 /// The zero-motion test after the translation-only refinement: where the robust photometric
 /// cost of standing still (the refined yaw, no translation) is within `1 + margin` of the
 /// refined pose's, the step's translation is zero. An agent pressed against a wall sees a
@@ -202,11 +213,35 @@ impl Odometry {
         Ok(rows.iter().map(|r| motion_of(*r)).collect())
     }
 
+    /// One dead-reckoning step of a batch: each pair's motion, its yaw held by its episode's
+    /// walls' heading where they measure it (the network's yaw picks the walls' branch, or the
+    /// free refinement's where the walls are noisy), the translation then refined alone.
+    /// `steps[i]` is pair i's heading state and proprioception.
+    pub fn heading_motions(
+        &self,
+        pairs: &[(&[f32], &[f32])],
+        steps: &mut [HeadingStep<'_>],
+    ) -> Result<Vec<Motion>> {
+        assert_eq!(pairs.len(), steps.len());
+        let net = self.network(pairs)?;
+        let noisy: Vec<bool> = steps.iter().map(|s| s.heading.noisy(s.wall)).collect();
+        let predicted = self.yaw_predictions(pairs, &net, &noisy);
+        let priors: Vec<StepPrior> = steps
+            .iter_mut()
+            .zip(predicted)
+            .map(|(s, dyaw)| {
+                let yaw = s.heading.step_yaw(s.prev_yaw, dyaw, s.wall);
+                StepPrior::new(yaw, s.action, s.collided)
+            })
+            .collect();
+        Ok(self.refine(pairs, &net, &priors))
+    }
+
     /// The yaw change each pair's walls' heading filters with ([`ManhattanHeading`]): the
     /// network's where the walls pin the yaw outright, the free refinement's where `noisy[i]`
     /// (the walls too noisy to pin it: the refined yaw is about five times the network's
     /// precision under Redwood depth noise, 0.011 against 0.049 rad a step).
-    pub fn yaw_predictions(
+    fn yaw_predictions(
         &self,
         pairs: &[(&[f32], &[f32])],
         net: &[Motion],

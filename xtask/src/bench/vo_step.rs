@@ -15,7 +15,7 @@ use std::sync::Arc;
 use std::time::Instant;
 use uvonav::cli::HeadingArg;
 use uvonav::vo::heading::WallDirection;
-use uvonav::vo::odometry::{Odometry, StepPrior};
+use uvonav::vo::odometry::{HeadingStep, Odometry};
 
 /// `cargo xtask bench vo-step`'s flags.
 #[derive(clap::Args)]
@@ -120,7 +120,6 @@ pub fn run(a: &Args) -> Result<()> {
                 .map(|i| o.wall(&batch.depth_m[i * px..(i + 1) * px]))
                 .collect()
         };
-        let net = o.network(&pairs)?;
         let mut headings: Vec<_> = (0..a.envs)
             .map(|i| {
                 let mut h = o.episode_heading();
@@ -128,20 +127,18 @@ pub fn run(a: &Args) -> Result<()> {
                 h
             })
             .collect();
-        // `filtered` on noisy walls: a free refinement predicts the step's yaw first.
-        let noisy: Vec<bool> = (0..a.envs)
-            .map(|i| headings[i].noisy(walls_after[i]))
-            .collect();
-        let predicted = o.yaw_predictions(&pairs, &net, &noisy);
-        let priors: Vec<StepPrior> = predicted
-            .iter()
+        let mut steps: Vec<HeadingStep> = headings
+            .iter_mut()
             .enumerate()
-            .map(|(i, &dyaw)| {
-                let yaw = headings[i].step_yaw(0.0, dyaw, walls_after[i]);
-                StepPrior::new(yaw, Some(Action::MoveForward), collided[i])
+            .map(|(i, h)| HeadingStep {
+                heading: h,
+                prev_yaw: 0.0,
+                wall: walls_after[i],
+                action: Some(Action::MoveForward),
+                collided: collided[i],
             })
             .collect();
-        std::hint::black_box(o.refine(&pairs, &net, &priors));
+        std::hint::black_box(o.heading_motions(&pairs, &mut steps)?);
         Ok(())
     };
     let time = |o: &Odometry, with_cues: bool| -> Result<f64> {
