@@ -68,10 +68,10 @@ pub struct HeadingConfig {
     /// clean depth 0.006; `ManhattanHeading`).
     pub step_var: f32,
     /// 0 (the default): every wall measurement is taken as exact and pins the yaw. Above 0
-    /// (`filtered`: 16), a frame's wall measurement has standard deviation
-    /// `noise_gain * s^2 / support`, s the
-    /// median spread of the episode's measurements so far (the sensor's noise: about 0.0024
-    /// rad on rendered depth, 0.013 under Redwood's), `support` the frame's. Fitted on the
+    /// (`filtered`: 16), a frame's wall measurement has standard deviation `noise_gain * s^2 /
+    /// support`, s the median spread of the episode's measurements so far (the sensor's
+    /// noise: about 0.0024 rad on rendered depth, 0.013 under Redwood's), `support` the
+    /// frame's. Fitted on the
     /// expert-driven first 100 val episodes, where the frames' errors (against the truth)
     /// fall as 1 / support: rms 0.047 rad at support 0.065, 0.0097 at 0.35 under Redwood;
     /// 0.0006 and 0.0002 on clean depth.
@@ -82,6 +82,20 @@ pub struct HeadingConfig {
 }
 
 impl HeadingConfig {
+    /// The walls weighed by their measured precision ([`ManhattanHeading`]'s filter), for a
+    /// noisy depth sensor. EXPERIMENT, not the default: under Redwood depth noise it halves
+    /// the per-step error of the expert-driven VO (first 100 val episodes: 2.44 cm / 0.0108 rad
+    /// against 4.10 cm / 0.0200) but not its final error (0.272 m mean against 0.266), which a
+    /// forward under-estimate (+0.44 cm a forward step) dominates, and the navigation of the
+    /// first 142 val episodes under Redwood ties (38.0% against 38.7%), at about twice the VO's
+    /// time (a free refinement before the pinned one).
+    pub fn filtered() -> Self {
+        Self {
+            noise_gain: 16.0,
+            ..Self::default()
+        }
+    }
+
     /// The normals' half-stencil (pixels) at an image `width` pixels wide.
     pub fn normal_step_at(&self, width: usize) -> usize {
         ((self.normal_step_px as f32 * width as f32 / 64.0).round() as usize).max(1)
@@ -100,22 +114,6 @@ impl Default for HeadingConfig {
             step_var: 1e-4,
             noise_gain: 0.0,
             precise_rad: 2e-3,
-        }
-    }
-}
-
-impl HeadingConfig {
-    /// The walls weighed by their measured precision ([`ManhattanHeading`]'s filter), for a
-    /// noisy depth sensor. EXPERIMENT, not the default: under Redwood depth noise it halves
-    /// the per-step error of the expert-driven VO (first 100 val episodes: 2.44 cm / 0.0108 rad
-    /// against 4.10 cm / 0.0200) but not its final error (0.272 m mean against 0.266), which a
-    /// forward under-estimate (+0.44 cm a forward step) dominates, and the navigation of the
-    /// first 142 val episodes under Redwood ties (38.0% against 38.7%), at about twice the VO's
-    /// time (a free refinement before the pinned one).
-    pub fn filtered() -> Self {
-        Self {
-            noise_gain: 16.0,
-            ..Self::default()
         }
     }
 }
@@ -224,11 +222,12 @@ pub fn wall_direction(
 /// A Kalman filter over two angles: the walls' direction in the start frame (`reference`,
 /// modulo 90 degrees, set by the first measurement) and the current yaw. Between frames the
 /// yaw moves by the estimator's step (its variance grows by `step_var`); a frame's walls
-/// measure `reference - yaw` with the variance of [`HeadingConfig::noise_gain`]. On rendered
-/// depth a measurement's error (about 1e-4 rad) is far below a step's, and the filter pins the
-/// yaw to the walls outright, as a plain pin would; under a noisy sensor (Redwood: about 0.02
-/// rad a frame) it weighs the walls against the refined VO step, and the reference itself is
-/// refined by later frames instead of keeping the first frame's error all episode long.
+/// measure `reference - yaw` with the variance of [`HeadingConfig::noise_gain`]. By default
+/// (`noise_gain` 0) every measurement is exact and pins the yaw outright. With
+/// [`HeadingConfig::filtered`], on rendered depth a measurement's error (about 1e-4 rad) is
+/// still far below a step's and it pins alike; under a noisy sensor (Redwood: about 0.02 rad
+/// a frame) it weighs the walls against the refined VO step, and later frames refine the
+/// reference instead of the first frame's error staying all episode long.
 #[derive(Clone, Debug, Default, PartialEq)]
 pub struct ManhattanHeading {
     cfg: HeadingConfig,
