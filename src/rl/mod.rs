@@ -4,6 +4,7 @@
 //! steps the environments and checkpoints the run ([`runner`]), kept apart as rsl_rl and cleanrl
 //! keep algorithm, storage and runner apart.
 
+mod actors;
 pub mod dist;
 mod envs;
 pub mod gae;

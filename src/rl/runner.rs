@@ -4,11 +4,13 @@
 //!
 //! Each phase of the config mixes the acting policy with the expert (DAgger's beta) and weighs
 //! imitation against PPO; `configs/policy/oracle-cpu.toml` runs behaviour cloning, then DAgger,
-//! then PPO. The expert and the GPS+compass goal read the true pose: this runner trains the
-//! labelled GPS+compass baseline (the oracle), and nothing it trains is GPS-free.
+//! then PPO. The expert reads the true pose (its labels and DAgger's steps); the policy's goal
+//! is the GPS+compass one (the labelled oracle) or, for `uvonav finetune`, the VO's
+//! dead-reckoned goal (GPS-free). The acting side lives in `rl::actors`.
 
+use super::actors::{Actors, WINDOW};
 use super::dist::Comm;
-use super::envs::{aim_rows, aim_tensors, observe, step_values, vo_yaw, Envs};
+use super::envs::Envs;
 use super::gae::{gae, Rollout};
 use super::replay::{Replay, ReplayConfig};
 use super::run_folder::{
@@ -16,23 +18,19 @@ use super::run_folder::{
 };
 use super::storage::RolloutStorage;
 use super::update::{update_dist, Targets, UpdateStats};
-use crate::eval::drift::goal_point;
 use crate::eval::episodes::{split_episodes, EpisodeSet};
 use crate::eval::Sensors;
 use crate::nn::init::SeededVarMap;
 use crate::nn::io::named_vars;
 use crate::policy::config::{GoalSensor, Phase, PolicyMeta, TrainPolicyConfig};
-use crate::policy::net::AimInputs;
-use crate::policy::obs::{choose, StepTensors};
 use crate::policy::vo_goal::VoGoalSensor;
 use crate::policy::{PolicyNet, RecurrentState};
 use crate::progress::Progress;
 use crate::vo::optim::{Optimizer, OptimizerKind};
 use anyhow::{bail, Context, Result};
-use candle_core::{DType, Device, Tensor};
+use candle_core::{DType, Device};
 use candle_nn::{VarBuilder, VarMap};
-use sim::agent::Action;
-use sim::env::{EnvConfig, StepOutcome};
+use sim::env::EnvConfig;
 use sim::nav::ShortestPathFollower;
 use sim::render::CameraSpec;
 use sim::rng::Rng;
@@ -42,9 +40,6 @@ use std::collections::VecDeque;
 use std::io::Write;
 use std::path::Path;
 use std::time::Instant;
-
-/// Episodes the logged means run over (habitat-baselines' window of 50 per worker, about).
-const WINDOW: usize = 100;
 
 fn lerp(a: f64, b: f64, t: f64) -> f64 {
     a + (b - a) * t
@@ -62,9 +57,9 @@ pub fn train(cfg: &TrainPolicyConfig, out: &Path) -> Result<TrainState> {
 /// environments (its own seeds), and the gradients are averaged every minibatch, so the
 /// weights stay the same everywhere (checked at the end). Frames count all workers'.
 ///
-/// Each update: a rollout ([`Actors::collect`]), its advantages (GAE, bootstrapped from the
+/// Each update: a rollout (`Actors::collect`), its advantages (GAE, bootstrapped from the
 /// critic), the PPO / imitation update, the replay's imitation updates where the phase keeps
-/// one ([`Imitation`]), a `train.csv` row ([`Log`]), and a checkpoint every
+/// one (`Imitation`), a `train.csv` row (`Log`), and a checkpoint every
 /// `checkpoint_every` updates and at each phase's end.
 pub fn train_with(cfg: &TrainPolicyConfig, out: &Path, comm: &dyn Comm) -> Result<TrainState> {
     let dev = Device::Cpu;
@@ -410,169 +405,6 @@ impl Model {
     }
 }
 
-/// The acting side of a run: the environments, the policy's recurrent state carried from step
-/// to step, the expert that labels every step, and the window of finished episodes.
-struct Actors<'a> {
-    envs: Envs<'a>,
-    expert: ShortestPathFollower,
-    sensor: GoalSensor,
-    rec: RecurrentState,
-    /// Whether each environment's last step ended its episode (its state resets at the next).
-    done_before: Vec<bool>,
-    finished: VecDeque<Finished>,
-    /// The policy's depth image, (height, width).
-    hw: (usize, usize),
-    dev: Device,
-}
-
-impl Actors<'_> {
-    /// One rollout into `storage` (begun by the caller): each step the policy acts (or, with
-    /// probability `share`, the expert: DAgger's beta) and every step stores the expert's
-    /// label, the action's log-probability, the critic's value, the reward and how the step
-    /// ended (a truncation keeps the critic's value of its cut-off observation). Stops early
-    /// where `cut(len)` says so. Returns the episodes finished.
-    fn collect(
-        &mut self,
-        net: &PolicyNet,
-        storage: &mut RolloutStorage,
-        share: f64,
-        rng: &mut Rng,
-        mut cut: impl FnMut(usize) -> Result<bool>,
-    ) -> Result<u64> {
-        let n = self.done_before.len();
-        let px = self.hw.0 * self.hw.1;
-        let all: Vec<usize> = (0..n).collect();
-        let mut episodes = 0;
-        for t in 0..storage.steps {
-            let row = t * n;
-            {
-                let (d, g, p) = (
-                    &mut storage.depth[row * px..(row + n) * px],
-                    &mut storage.goal[row * 3..(row + n) * 3],
-                    &mut storage.prev_action[row..row + n],
-                );
-                observe(&self.envs, self.sensor, &all, d, g, p);
-            }
-            let resets: Vec<f32> = self.done_before.iter().map(|&b| b as u8 as f32).collect();
-            let x = StepTensors::new(
-                storage.depth[row * px..(row + n) * px].to_vec(),
-                storage.goal[row * 3..(row + n) * 3].to_vec(),
-                storage.prev_action[row..row + n].to_vec(),
-                resets,
-                self.hw,
-                &self.dev,
-            )?;
-            let rows = aim_rows(net, &self.envs, &all);
-            if let (Some((c, p)), Some(a)) = (&rows, &net.aim) {
-                storage.collided[row..row + n].copy_from_slice(c);
-                let cells = a.place.len();
-                storage.start_place[row * cells..(row + n) * cells].copy_from_slice(p);
-                for i in 0..n {
-                    // L_vc's targets: the VO-integrated pose, never the true one.
-                    let (pc, hc) =
-                        a.targets(goal_point(self.envs.vo_goal[i]), vo_yaw(&self.envs, i));
-                    storage.place_target[row + i] = pc;
-                    storage.head_target[row + i] = hc;
-                }
-            }
-            let aim = rows
-                .map(|(c, p)| aim_tensors(c, p, &self.dev))
-                .transpose()?;
-            let mut input = x.input();
-            input.aim = aim.as_ref().map(|(c, p)| AimInputs {
-                collided: c,
-                start_place: p,
-            });
-            let o = net.forward(&input, &self.rec)?;
-            self.rec = o.state.detach();
-            let logits = o.logits.reshape((n, ()))?.to_vec2::<f32>()?;
-            let values = o.values.flatten_all()?.to_vec1::<f32>()?;
-            let mut actions = Vec::with_capacity(n);
-            for i in 0..n {
-                let e = &self.envs.batch.envs[i];
-                let label =
-                    self.expert
-                        .next_action(e.geodesic_field(), &e.assets().world, &e.true_state());
-                let (mine, _) = choose(&logits[i], false, rng.uniform());
-                let act = if rng.bernoulli(share) {
-                    label.id() as u32
-                } else {
-                    mine
-                };
-                storage.actions[row + i] = act;
-                storage.log_probs[row + i] = log_prob(&logits[i], act);
-                storage.values[row + i] = values[i];
-                storage.expert[row + i] = label.id() as u32;
-                actions.push(Action::from_id(act as u8).expect("an action id"));
-            }
-            let outs = self.envs.step(&actions)?;
-            let mut truncated = vec![];
-            for (i, o) in outs.iter().enumerate() {
-                let o: &StepOutcome = o.as_ref().expect("every slot runs an episode");
-                storage.rewards[t][i] = o.reward;
-                storage.terminated[t][i] = o.terminated;
-                storage.truncated[t][i] = o.truncated;
-                self.envs.reward_sum[i] += o.reward;
-                if o.truncated {
-                    truncated.push(i);
-                }
-                self.done_before[i] = o.done();
-            }
-            if !truncated.is_empty() {
-                // The value of the cut-off observation, before the environment restarts.
-                let v = step_values(
-                    net,
-                    &self.envs,
-                    self.sensor,
-                    &truncated,
-                    &self.rec,
-                    &self.dev,
-                )?;
-                for (k, &i) in truncated.iter().enumerate() {
-                    storage.truncated_values[t][i] = v[k];
-                }
-            }
-            for (i, o) in outs.iter().enumerate() {
-                let o = o.as_ref().expect("every slot runs an episode");
-                if let Some(m) = o.metrics {
-                    self.finished.push_back(Finished {
-                        reward: self.envs.reward_sum[i],
-                        success: m.success,
-                        spl: m.spl,
-                        soft_spl: m.soft_spl,
-                        distance: m.distance_to_goal_m,
-                    });
-                    if self.finished.len() > WINDOW {
-                        self.finished.pop_front();
-                    }
-                    episodes += 1;
-                    self.envs.restart(i)?;
-                }
-            }
-            storage.len += 1;
-            if cut(storage.len)? {
-                break;
-            }
-        }
-        Ok(episodes)
-    }
-
-    /// The bootstrap: the critic's value of the observation after the rollout (the state of
-    /// environments that just restarted is reset inside the forward).
-    fn bootstrap(&self, net: &PolicyNet) -> Result<Vec<f32>> {
-        let n = self.done_before.len();
-        let all: Vec<usize> = (0..n).collect();
-        let keep: Vec<f32> = self
-            .done_before
-            .iter()
-            .map(|&b| 1.0 - b as u8 as f32)
-            .collect();
-        let keep = Tensor::from_vec(keep, (n, 1), &self.dev)?;
-        let masked = self.rec.map(|t| t.broadcast_mul(&keep))?;
-        step_values(net, &self.envs, self.sensor, &all, &masked, &self.dev)
-    }
-}
-
 /// DAgger's aggregated dataset, made when a phase first asks for one (memory only: a resumed
 /// run starts it empty), and the rollout a stored one is unpacked into.
 struct Imitation {
@@ -710,11 +542,4 @@ impl Log {
         self.rows.push(row);
         Ok(())
     }
-}
-
-/// The log-probability of action `a` under `logits`.
-fn log_prob(logits: &[f32], a: u32) -> f32 {
-    let m = logits.iter().cloned().fold(f32::MIN, f32::max);
-    let z: f32 = logits.iter().map(|&l| (l - m).exp()).sum();
-    logits[a as usize] - m - z.ln()
 }
