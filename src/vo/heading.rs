@@ -259,6 +259,9 @@ impl ManhattanHeading {
     /// episode's spreads so far and this frame's taken as the sensor's noise.
     fn measurement_sd(&self, wall: Option<WallDirection>) -> Option<f32> {
         let w = wall?;
+        if self.cfg.noise_gain == 0.0 {
+            return Some(0.0); // every measurement exact: no need for the sensor's noise level
+        }
         let mut s: Vec<f32> = self.spreads.iter().copied().chain([w.spread]).collect();
         let mid = s.len() / 2;
         let (_, median, _) = s.select_nth_unstable_by(mid, f32::total_cmp);
