@@ -71,10 +71,9 @@ pub struct HeadingConfig {
     /// (`filtered`: 16), a frame's wall measurement has standard deviation `noise_gain * s^2 /
     /// support`, s the median spread of the episode's measurements so far (the sensor's
     /// noise: about 0.0024 rad on rendered depth, 0.013 under Redwood's), `support` the
-    /// frame's. Fitted on the
-    /// expert-driven first 100 val episodes, where the frames' errors (against the truth)
-    /// fall as 1 / support: rms 0.047 rad at support 0.065, 0.0097 at 0.35 under Redwood;
-    /// 0.0006 and 0.0002 on clean depth.
+    /// frame's. Fitted on the expert-driven first 100 val episodes, where the frames' errors
+    /// (against the truth) fall as 1 / support: rms 0.047 rad at support 0.065, 0.0097 at
+    /// 0.35 under Redwood; 0.0006 and 0.0002 on clean depth.
     pub noise_gain: f32,
     /// Measurements more precise than this (standard deviation, rad) pin the yaw outright;
     /// less precise ones are worth a refined yaw prediction ([`ManhattanHeading::noisy`]).
@@ -192,14 +191,12 @@ pub fn wall_direction(
     // The circular mean of the inliers around the peak.
     let band = 4.0 * cfg.inlier_rad;
     let (mut s, mut c, mut n) = (0f64, 0f64, 0usize);
-    let mut inliers = Vec::with_capacity(votes.len());
     for &phi in &votes {
         let d = wrap_angle(phi - centre);
         if d.abs() <= band {
             s += (d as f64).sin();
             c += (d as f64).cos();
             n += 1;
-            inliers.push(d);
         }
     }
     let support = n as f32 / (width * height) as f32;
@@ -207,7 +204,14 @@ pub fn wall_direction(
         return None;
     }
     let mean = s.atan2(c) as f32;
-    let var = inliers.iter().map(|&d| (d - mean).powi(2)).sum::<f32>() / n as f32;
+    // Their spread about that mean: a second pass over the votes (no buffer per frame).
+    let var = votes
+        .iter()
+        .map(|&phi| wrap_angle(phi - centre))
+        .filter(|d| d.abs() <= band)
+        .map(|d| (d - mean).powi(2))
+        .sum::<f32>()
+        / n as f32;
     let phi = wrap_angle(centre + mean);
     Some(WallDirection {
         angle: wrap_quarter(phi / 4.0),
@@ -295,7 +299,9 @@ impl ManhattanHeading {
     pub fn correct(&mut self, yaw: f32, wall: Option<WallDirection>) -> Option<f32> {
         let r_sd = self.measurement_sd(wall)?;
         let w = wall?;
-        self.spreads.push(w.spread);
+        if self.cfg.noise_gain > 0.0 {
+            self.spreads.push(w.spread);
+        }
         let r_var = r_sd * r_sd;
         let p = self.cov;
         let Some(alpha) = self.reference else {
