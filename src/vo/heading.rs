@@ -86,8 +86,8 @@ impl HeadingConfig {
     /// the per-step error of the expert-driven VO (first 100 val episodes: 2.44 cm / 0.0108 rad
     /// against 4.10 cm / 0.0200) but not its final error (0.272 m mean against 0.266), which a
     /// forward under-estimate (+0.44 cm a forward step) dominates, and the navigation of the
-    /// first 142 val episodes under Redwood ties (38.0% against 38.7%), at about twice the VO's
-    /// time (a free refinement before the pinned one).
+    /// first 142 val episodes under Redwood ties (38.0% against 38.7%), at the cost of a free
+    /// refinement before the pinned one on every noisy step (not timed side by side).
     pub fn filtered() -> Self {
         Self {
             noise_gain: 16.0,
