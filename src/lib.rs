@@ -7,6 +7,7 @@ pub mod dataset;
 pub mod eval;
 pub mod nn;
 pub mod ops;
+pub mod overlay;
 pub mod paths;
 pub mod plot;
 pub mod policy;

@@ -131,7 +131,11 @@ fn policy_configs_check_the_success_radius_and_sync_frac() {
     let tight_path = dir.join("finetune-tight-cpu.toml");
     let tight = TrainPolicyConfig::load(&tight_path).unwrap();
     assert_eq!(tight.env.success_distance_m, 0.2);
-    let text = std::fs::read_to_string(&tight_path).unwrap();
+    // The overlay's `base` is relative to it: the copies below name it by its full path.
+    let text = std::fs::read_to_string(&tight_path).unwrap().replace(
+        "base = \"finetune-cpu.toml\"",
+        &format!("base = {:?}", dir.join("finetune-cpu.toml")),
+    );
     let tmp = tempfile::tempdir().unwrap();
     let refused = |from: &str, to: &str| {
         let p = tmp.path().join("c.toml");
@@ -161,4 +165,44 @@ fn policy_configs_check_the_success_radius_and_sync_frac() {
         .noise_spec()
         .unwrap();
     assert_eq!((spec.rgb_sigma, spec.redwood), (Some(0.05), true));
+}
+
+/// A policy config may be an overlay on a `base` (as the VO's are): Table II rows 7-9 are row
+/// 12's recipe (`finetune-joint-cpu.toml`) with only the VO changed, and an unknown key in an
+/// overlay is refused naming both files.
+#[test]
+fn policy_overlays_change_only_their_keys() {
+    use uvonav::policy::config::TrainPolicyConfig;
+    let dir = root().join("configs/policy");
+    let base = TrainPolicyConfig::load(&dir.join("finetune-joint-cpu.toml")).unwrap();
+    for (row, vo) in [
+        (
+            "table2-7-rgb-rgb-aim-cpu",
+            "assets/vo/table2/1-rgb-rgb-regression",
+        ),
+        (
+            "table2-8-rgbd-rgbd-aim-cpu",
+            "assets/vo/table2/3-rgbd-rgbd-regression",
+        ),
+        (
+            "table2-9-rgbd-rgbde-aim-cpu",
+            "assets/vo/baselines/cpu-regression",
+        ),
+    ] {
+        let c = TrainPolicyConfig::load(&dir.join(format!("{row}.toml"))).unwrap();
+        let mut expected = base.clone();
+        let v = expected.train.vo.as_mut().unwrap();
+        v.weights = Path::new(vo).join("model.safetensors");
+        assert_eq!(c, expected, "{row}");
+        assert!(root().join(vo).join("model.safetensors").is_file(), "{vo}");
+    }
+    let tmp = tempfile::tempdir().unwrap();
+    let p = tmp.path().join("bad.toml");
+    let base_path = dir.join("finetune-joint-cpu.toml");
+    std::fs::write(&p, format!("base = {base_path:?}\n[train]\nenvz = 2\n")).unwrap();
+    let e = format!("{:#}", TrainPolicyConfig::load(&p).unwrap_err());
+    assert!(
+        e.contains("envz") && e.contains("bad.toml") && e.contains("finetune-joint-cpu.toml"),
+        "{e}"
+    );
 }

@@ -204,6 +204,13 @@ place_sigma_m = 0.5
 head_cells = 12
 head_kappa = 20.0
 "#;
+    // The VO the policy is fine-tuned with, copied away from the shipped path, so that its
+    // evaluation shows which VO it ran.
+    let vo = tmp.path().join("vo");
+    std::fs::create_dir(&vo).unwrap();
+    for f in ["model.safetensors", "config.toml", "meta.json"] {
+        std::fs::copy(root.join("assets/vo/cpu").join(f), vo.join(f)).unwrap();
+    }
     let ft = TINY[..phases]
         .replace("goal_sensor = \"gps-compass\"", "goal_sensor = \"vo\"")
         .replace("aim_features = 0", "aim_features = 8")
@@ -211,7 +218,7 @@ head_kappa = 20.0
         + &format!(
             "init = {:?}\n[train.vo]\nweights = {:?}\nrefine = 0\n\n",
             run.join("model.safetensors"),
-            root.join("assets/vo/cpu/model.safetensors")
+            vo.join("model.safetensors")
         )
         + r#"[[phase]]
 name = "finetune"
@@ -271,6 +278,10 @@ freeze_visual = true
         String::from_utf8_lossy(&out.stderr)
     );
     assert!(stdout.starts_with("eval val gps-free: SR "), "{stdout}");
+    // With no `--vo`, a fine-tuned policy runs the VO it was fine-tuned with (its policy.json).
+    let report = std::fs::read_to_string(o.join("report.json")).unwrap();
+    let vo_path = format!("{}", vo.join("model.safetensors").display());
+    assert!(report.contains(&vo_path.replace('\\', "\\\\")), "{report}");
 }
 
 /// `mpirun -np N uvonav train-policy --config CFG --out RUN` (as root, oversubscribed: CI and

@@ -30,9 +30,10 @@ pub struct Args {
     /// policy was trained with.
     #[arg(long, value_enum)]
     goal: Option<GoalArg>,
-    /// The frozen stage-I VO of the `vo` goal (weights file or folder).
-    #[arg(long, default_value = "assets/vo/cpu/model.safetensors")]
-    vo: PathBuf,
+    /// The frozen stage-I VO of the `vo` goal (weights file or folder). Default: the VO a
+    /// GPS-free policy was fine-tuned with (its `policy.json`), else the shipped `assets/vo/cpu`.
+    #[arg(long)]
+    vo: Option<PathBuf>,
     /// Test-time refinement iterations of the VO per step (no labels); 0: the network alone.
     #[arg(long, default_value_t = 10)]
     vo_refine: usize,
@@ -98,6 +99,16 @@ pub struct Args {
 pub const ORACLE_WEIGHTS: &str = "assets/policy/oracle-cpu";
 /// The shipped GPS-free agent's weights folder (the oracle fine-tuned with the VO and the AIM).
 pub const GPS_FREE_WEIGHTS: &str = "assets/policy/gps-free-cpu";
+/// The shipped stage-I VO: the `vo` goal's VO where neither `--vo` nor the policy names one.
+pub const DEFAULT_VO: &str = "assets/vo/cpu/model.safetensors";
+
+/// The VO weights a policy folder's `policy.json` says it was fine-tuned with (None: trained on
+/// the true pose, or before the VO was recorded). A policy fine-tuned on one VO is evaluated on
+/// that VO unless `--vo` says otherwise.
+fn trained_vo(dir: &std::path::Path) -> Result<Option<PathBuf>> {
+    let meta = crate::policy::config::PolicyMeta::load(&dir.join("policy.json"))?;
+    Ok(meta.vo.map(|v| v.weights))
+}
 
 /// Where an evaluated policy's goal comes from.
 #[derive(Clone, Copy, Debug, PartialEq, Eq, clap::ValueEnum)]
@@ -146,6 +157,11 @@ fn make_agent(a: &Args) -> Result<(Box<dyn Agent>, Option<String>)> {
             (dir, goal)
         }
     };
+    let vo_weights = match &a.vo {
+        Some(vo) => vo.clone(),
+        None if a.agent == "dropin" => PathBuf::from(DEFAULT_VO),
+        None => trained_vo(&dir)?.unwrap_or_else(|| PathBuf::from(DEFAULT_VO)),
+    };
     // `oracle` is the shipped GPS+compass baseline; another folder trained on the true pose is
     // named for its goal sensor, so an evaluation line never passes it off as the shipped one.
     let base_name = if a.agent == "oracle" || a.agent == "dropin" {
@@ -163,7 +179,7 @@ fn make_agent(a: &Args) -> Result<(Box<dyn Agent>, Option<String>)> {
             None,
         )),
         GoalArg::Vo => {
-            let weights = crate::paths::existing(&a.vo, "VO weights")?;
+            let weights = crate::paths::existing(&vo_weights, "VO weights")?;
             let odometry = Odometry::load(&weights, a.vo_refine)?
                 .with_heading(a.heading.config())
                 .with_standing(a.heading.standing(a.no_standing));

@@ -1,7 +1,8 @@
 //! `uvonav train-vo`: stage I training from a TOML config (see `uvonav::vo::train`), with
 //! `--set` overrides of single keys and `--seed` for another seed of the same run.
 
-use crate::vo::config::{overlay, VoConfig};
+use crate::overlay;
+use crate::vo::config::VoConfig;
 use crate::vo::train::{run as train, RunOptions};
 use anyhow::Result;
 use clap::Parser;

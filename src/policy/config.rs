@@ -155,13 +155,21 @@ pub struct TrainPolicyConfig {
 }
 
 impl TrainPolicyConfig {
+    /// Loads a policy config file, resolving its `base` chain ([`crate::overlay`]: an overlay
+    /// names its base and the keys it changes; `[[phase]]`, an array, replaces as a whole).
     pub fn load(path: &Path) -> Result<Self> {
-        let s = std::fs::read_to_string(path)
-            .with_context(|| format!("reading policy config {}", path.display()))?;
-        let c: Self = toml::from_str(&s)
-            .with_context(|| format!("parsing policy config {}", path.display()))?;
-        c.validate()
+        let mut chain = Vec::new();
+        let table = crate::overlay::resolve(path, &mut chain)
             .with_context(|| format!("policy config {}", path.display()))?;
+        let origin = chain
+            .iter()
+            .map(|p| p.display().to_string())
+            .collect::<Vec<_>>()
+            .join(" on base ");
+        let c = Self::deserialize(toml::Value::Table(table))
+            .with_context(|| format!("parsing policy config {origin}"))?;
+        c.validate()
+            .with_context(|| format!("policy config {origin}"))?;
         Ok(c)
     }
 

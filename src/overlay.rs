@@ -1,0 +1,84 @@
+//! Configs as a base plus overlays, for the VO's run configs and the policy's alike: a file may
+//! say `base = "../cpu.toml"` (relative to the file) and give only the keys it changes; tables
+//! merge recursively, other values (arrays of tables such as a policy's `[[phase]]` included)
+//! replace. `--set key=value` overrides apply after the chain.
+
+use anyhow::{bail, Context, Result};
+use std::path::{Path, PathBuf};
+
+/// The merged table of the config at `path` and its `base` chain; `chain` gets every file
+/// read, the given one first.
+pub fn resolve(path: &Path, chain: &mut Vec<PathBuf>) -> Result<toml::Table> {
+    if chain.iter().any(|p| p == path) || chain.len() > 16 {
+        bail!("config {}: its `base` chain loops", chain[0].display());
+    }
+    chain.push(path.to_path_buf());
+    let text = std::fs::read_to_string(path)
+        .with_context(|| format!("reading config {}", path.display()))?;
+    let mut table: toml::Table =
+        toml::from_str(&text).with_context(|| format!("config {}", path.display()))?;
+    let Some(base) = table.remove("base") else {
+        return Ok(table);
+    };
+    let Some(base) = base.as_str() else {
+        bail!(
+            "config {}: `base` must be a path (a string)",
+            path.display()
+        );
+    };
+    let dir = path.parent().unwrap_or(Path::new(""));
+    let mut merged = resolve(&dir.join(base), chain)
+        .with_context(|| format!("the base of config {}", path.display()))?;
+    merge(&mut merged, table);
+    Ok(merged)
+}
+
+/// Merges `over` into `base`: tables recursively, any other value replaces.
+pub fn merge(base: &mut toml::Table, over: toml::Table) {
+    for (k, v) in over {
+        match (base.get_mut(&k), v) {
+            (Some(toml::Value::Table(b)), toml::Value::Table(o)) => merge(b, o),
+            (_, v) => {
+                base.insert(k, v);
+            }
+        }
+    }
+}
+
+/// Sets the dotted `key` (e.g. `train.lr`) to `value`, creating tables on the way.
+pub fn set(table: &mut toml::Table, key: &str, value: toml::Value) -> Result<()> {
+    let mut parts: Vec<&str> = key.split('.').collect();
+    let leaf = parts.pop().filter(|l| !l.is_empty());
+    let Some(leaf) = leaf else {
+        bail!("empty key");
+    };
+    let mut t = table;
+    for p in parts {
+        let next = t
+            .entry(p)
+            .or_insert_with(|| toml::Value::Table(toml::Table::new()));
+        let Some(inner) = next.as_table_mut() else {
+            bail!("`{p}` is not a table");
+        };
+        t = inner;
+    }
+    t.insert(leaf.to_string(), value);
+    Ok(())
+}
+
+/// Parses `key=value` of `--set`: the value as TOML (`1e-4`, `true`, `'adam'`), or as a
+/// string when it is not TOML (`runs/x`).
+pub fn parse_set(arg: &str) -> Result<(String, toml::Value), String> {
+    let (k, v) = arg
+        .split_once('=')
+        .ok_or_else(|| format!("'{arg}': expected key=value, e.g. train.lr=1e-4"))?;
+    let (k, v) = (k.trim(), v.trim());
+    if k.is_empty() {
+        return Err(format!("'{arg}': empty key"));
+    }
+    let value = toml::from_str::<toml::Table>(&format!("v = {v}"))
+        .ok()
+        .and_then(|mut t| t.remove("v"))
+        .unwrap_or_else(|| toml::Value::String(v.to_string()));
+    Ok((k.to_string(), value))
+}
