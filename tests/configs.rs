@@ -206,3 +206,31 @@ fn policy_overlays_change_only_their_keys() {
         "{e}"
     );
 }
+
+/// `[train.vo] filtered`: the walls' heading weighed by its measured precision (the experiment
+/// `eval --heading filtered` runs), only with the walls; the shipped recipe pins it plainly.
+#[test]
+fn the_filtered_heading_needs_the_walls() {
+    use uvonav::policy::config::TrainPolicyConfig;
+    use uvonav::vo::heading::HeadingConfig;
+    let base = root().join("configs/policy/finetune-cpu.toml");
+    let shipped = TrainPolicyConfig::load(&base).unwrap();
+    let vo = shipped.train.vo.as_ref().unwrap();
+    assert_eq!(vo.heading(), Some(HeadingConfig::default()));
+    assert!(!shipped.to_toml().contains("filtered"));
+    let tmp = tempfile::tempdir().unwrap();
+    let overlay = |keys: &str| {
+        let p = tmp.path().join("c.toml");
+        std::fs::write(&p, format!("base = {base:?}\n[train.vo]\n{keys}\n")).unwrap();
+        TrainPolicyConfig::load(&p)
+    };
+    let filtered = overlay("filtered = true").unwrap();
+    let vo = filtered.train.vo.as_ref().unwrap();
+    assert_eq!(vo.heading(), Some(HeadingConfig::filtered()));
+    assert_ne!(HeadingConfig::filtered(), HeadingConfig::default());
+    let e = format!(
+        "{:#}",
+        overlay("walls = false\nfiltered = true").unwrap_err()
+    );
+    assert!(e.contains("needs walls = true"), "{e}");
+}

@@ -36,13 +36,27 @@ pub struct VoSection {
     /// false: none, as the runs before it).
     #[serde(default)]
     pub standing: bool,
+    /// EXPERIMENT, with the walls: the walls weighed by their measured precision against the
+    /// refined VO step (`HeadingConfig::filtered`, for noisy depth; `eval --heading filtered`).
+    #[serde(default, skip_serializing_if = "std::ops::Not::not")]
+    pub filtered: bool,
 }
 
 impl VoSection {
+    /// What holds the dead-reckoned heading (None: the VO's own yaw).
+    pub fn heading(&self) -> Option<crate::vo::heading::HeadingConfig> {
+        use crate::vo::heading::HeadingConfig;
+        match (self.walls, self.filtered) {
+            (false, _) => None,
+            (true, false) => Some(HeadingConfig::default()),
+            (true, true) => Some(HeadingConfig::filtered()),
+        }
+    }
+
     /// The frozen VO this section names, with its heading prior.
     pub fn odometry(&self) -> anyhow::Result<crate::vo::odometry::Odometry> {
         let weights = crate::paths::existing(&self.weights, "the policy's VO weights")?;
-        let heading = self.walls.then(crate::vo::heading::HeadingConfig::default);
+        let heading = self.heading();
         let standing = (self.walls && self.standing).then(crate::vo::odometry::Standing::default);
         Ok(crate::vo::odometry::Odometry::load(&weights, self.refine)?
             .with_heading(heading)
@@ -210,6 +224,11 @@ impl TrainPolicyConfig {
             }
             (GoalSensor::GpsCompass, Some(_)) => {
                 anyhow::bail!("[train.vo] is for goal_sensor = \"vo\" only")
+            }
+            (_, Some(v)) if v.filtered && !v.walls => {
+                anyhow::bail!(
+                    "[train.vo] filtered = true filters the walls' heading: it needs walls = true"
+                )
             }
             _ => {}
         }
