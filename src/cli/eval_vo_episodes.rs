@@ -51,15 +51,7 @@ impl HeadingArg {
 
     /// What holds the heading (and whether the zero-motion test runs), for reports.
     pub fn describe(self, no_standing: bool) -> &'static str {
-        match (self, self.standing(no_standing).is_some()) {
-            (HeadingArg::Vo, _) => "",
-            (HeadingArg::Walls, false) => ", heading pinned to the walls",
-            (HeadingArg::Walls, true) => ", heading pinned to the walls, zero-motion test",
-            (HeadingArg::Filtered, false) => ", heading filtered against the walls",
-            (HeadingArg::Filtered, true) => {
-                ", heading filtered against the walls, zero-motion test"
-            }
-        }
+        crate::vo::heading::describe(self.config().as_ref(), self.standing(no_standing).is_some())
     }
 }
 

@@ -326,13 +326,7 @@ fn goal_vo(cfg: &TrainPolicyConfig) -> Result<Option<VoGoalSensor>> {
         "train-policy: GPS-free goal from the VO {} ({} refinement iterations{})",
         v.weights.display(),
         v.refine,
-        match (v.walls, v.filtered, v.standing) {
-            (true, false, true) => ", heading pinned to the walls, zero-motion test",
-            (true, false, false) => ", heading pinned to the walls",
-            (true, true, true) => ", heading filtered against the walls, zero-motion test",
-            (true, true, false) => ", heading filtered against the walls",
-            (false, ..) => "",
-        }
+        crate::vo::heading::describe(v.heading().as_ref(), v.walls && v.standing)
     );
     Ok(Some(VoGoalSensor::new(v.odometry()?)))
 }

@@ -117,6 +117,24 @@ impl Default for HeadingConfig {
     }
 }
 
+/// What holds a dead-reckoned heading, for reports and progress lines: "" for the VO's own yaw
+/// (`None`), else the walls (plain or `HeadingConfig::filtered`) and whether the zero-motion
+/// test runs. `eval`, `eval-vo` and `train-policy` all describe their VO with it.
+pub fn describe(heading: Option<&HeadingConfig>, standing: bool) -> &'static str {
+    match heading {
+        None => "",
+        Some(h) if *h == HeadingConfig::filtered() => {
+            if standing {
+                ", heading filtered against the walls, zero-motion test"
+            } else {
+                ", heading filtered against the walls"
+            }
+        }
+        Some(_) if standing => ", heading pinned to the walls, zero-motion test",
+        Some(_) => ", heading pinned to the walls",
+    }
+}
+
 /// `a` wrapped to [-pi/4, pi/4): the 90-degree ambiguity of a wall direction.
 pub fn wrap_quarter(a: f32) -> f32 {
     (a + FRAC_PI_4).rem_euclid(FRAC_PI_2) - FRAC_PI_4
