@@ -1,7 +1,9 @@
 //! Configs as a base plus overlays, for the VO's run configs and the policy's alike: a file may
 //! say `base = "../cpu.toml"` (relative to the file) and give only the keys it changes; tables
 //! merge recursively, other values (arrays of tables such as a policy's `[[phase]]` included)
-//! replace. `--set key=value` overrides apply after the chain.
+//! replace. `unset = ["net.aim"]` removes inherited keys (dotted paths into the base's merged
+//! table) before the file's own keys apply: a table the base has and the overlay must not.
+//! `--set key=value` overrides apply after the chain.
 
 use anyhow::{bail, Context, Result};
 use std::path::{Path, PathBuf};
@@ -17,7 +19,11 @@ pub fn resolve(path: &Path, chain: &mut Vec<PathBuf>) -> Result<toml::Table> {
         .with_context(|| format!("reading config {}", path.display()))?;
     let mut table: toml::Table =
         toml::from_str(&text).with_context(|| format!("config {}", path.display()))?;
+    let unset = table.remove("unset");
     let Some(base) = table.remove("base") else {
+        if unset.is_some() {
+            bail!("config {}: `unset` needs a `base`", path.display());
+        }
         return Ok(table);
     };
     let Some(base) = base.as_str() else {
@@ -29,8 +35,45 @@ pub fn resolve(path: &Path, chain: &mut Vec<PathBuf>) -> Result<toml::Table> {
     let dir = path.parent().unwrap_or(Path::new(""));
     let mut merged = resolve(&dir.join(base), chain)
         .with_context(|| format!("the base of config {}", path.display()))?;
+    for key in unset_keys(unset).with_context(|| format!("config {}", path.display()))? {
+        remove(&mut merged, &key)
+            .with_context(|| format!("config {}: `unset` {key:?}", path.display()))?;
+    }
     merge(&mut merged, table);
     Ok(merged)
+}
+
+/// The dotted keys of an `unset = [...]` value.
+fn unset_keys(unset: Option<toml::Value>) -> Result<Vec<String>> {
+    let Some(unset) = unset else {
+        return Ok(Vec::new());
+    };
+    let Some(keys) = unset.as_array() else {
+        bail!("`unset` must be an array of dotted keys, e.g. unset = [\"net.aim\"]");
+    };
+    keys.iter()
+        .map(|k| {
+            k.as_str()
+                .map(str::to_string)
+                .context("`unset` must be an array of dotted keys (strings)")
+        })
+        .collect()
+}
+
+/// Removes the dotted `key` from `table`; an error where the base has no such key.
+fn remove(table: &mut toml::Table, key: &str) -> Result<()> {
+    let mut parts: Vec<&str> = key.split('.').collect();
+    let leaf = parts.pop().unwrap_or_default();
+    let mut t = table;
+    for p in parts {
+        t = t
+            .get_mut(p)
+            .and_then(toml::Value::as_table_mut)
+            .with_context(|| format!("the base has no table `{p}`"))?;
+    }
+    t.remove(leaf)
+        .map(drop)
+        .with_context(|| format!("the base has no key `{leaf}` there"))
 }
 
 /// Merges `over` into `base`: tables recursively, any other value replaces.

@@ -207,6 +207,36 @@ fn policy_overlays_change_only_their_keys() {
     );
 }
 
+/// `unset`: an overlay drops a table its base has. Table II row 6 (`finetune-emb-cpu.toml`) is
+/// the shipped recipe without the AIM; as an overlay it resolves to what its full copy said.
+#[test]
+fn an_overlay_unsets_the_aim() {
+    use uvonav::policy::config::TrainPolicyConfig;
+    let dir = root().join("configs/policy");
+    let mut expected = TrainPolicyConfig::load(&dir.join("finetune-cpu.toml")).unwrap();
+    assert!(expected.net.aim.is_some());
+    expected.net.aim = None;
+    expected.net.aim_features = 0;
+    expected.phase[1].name = "finetune".into();
+    let emb = TrainPolicyConfig::load(&dir.join("finetune-emb-cpu.toml")).unwrap();
+    assert_eq!(emb, expected);
+    assert!(!emb.to_toml().contains("[net.aim"));
+
+    let tmp = tempfile::tempdir().unwrap();
+    let base = dir.join("finetune-cpu.toml");
+    let overlay = |text: &str| {
+        let p = tmp.path().join("c.toml");
+        std::fs::write(&p, text).unwrap();
+        TrainPolicyConfig::load(&p).map_err(|e| format!("{e:#}"))
+    };
+    let e = overlay(&format!("base = {base:?}\nunset = [\"net.aimm\"]\n")).unwrap_err();
+    assert!(e.contains("net.aimm") && e.contains("aimm"), "{e}");
+    let e = overlay(&format!("base = {base:?}\nunset = \"net.aim\"\n")).unwrap_err();
+    assert!(e.contains("array of dotted keys"), "{e}");
+    let e = overlay("unset = [\"net.aim\"]\n").unwrap_err();
+    assert!(e.contains("needs a `base`"), "{e}");
+}
+
 /// `[train.vo] filtered`: the walls' heading weighed by its measured precision (the experiment
 /// `eval --heading filtered` runs), only with the walls; the shipped recipe pins it plainly.
 #[test]
