@@ -35,6 +35,8 @@ pub struct Args {
     #[arg(long)]
     vo: Option<PathBuf>,
     /// Test-time refinement iterations of the VO per step (no labels); 0: the network alone.
+    /// This, `--heading` and `--no-standing` are the evaluation's, the same for every agent
+    /// (not what a policy's `policy.json` was fine-tuned with), so agents compare on one VO.
     #[arg(long, default_value_t = 10)]
     vo_refine: usize,
     /// What holds the `vo` goal's heading: `walls` (the VO's yaw pinned to the start frame's
@@ -102,14 +104,6 @@ pub const GPS_FREE_WEIGHTS: &str = "assets/policy/gps-free-cpu";
 /// The shipped stage-I VO: the `vo` goal's VO where neither `--vo` nor the policy names one.
 pub const DEFAULT_VO: &str = "assets/vo/cpu/model.safetensors";
 
-/// The VO weights a policy folder's `policy.json` says it was fine-tuned with (None: trained on
-/// the true pose, or before the VO was recorded). A policy fine-tuned on one VO is evaluated on
-/// that VO unless `--vo` says otherwise.
-fn trained_vo(dir: &std::path::Path) -> Result<Option<PathBuf>> {
-    let meta = crate::policy::config::PolicyMeta::load(&dir.join("policy.json"))?;
-    Ok(meta.vo.map(|v| v.weights))
-}
-
 /// Where an evaluated policy's goal comes from.
 #[derive(Clone, Copy, Debug, PartialEq, Eq, clap::ValueEnum)]
 pub enum GoalArg {
@@ -131,15 +125,15 @@ fn make_agent(a: &Args) -> Result<(Box<dyn Agent>, Option<String>)> {
         }
         "oracle" | "dropin" => (
             crate::paths::existing(std::path::Path::new(ORACLE_WEIGHTS), "oracle weights")?,
-            if a.agent == "dropin" {
+            Some(if a.agent == "dropin" {
                 GoalArg::Vo
             } else {
                 GoalArg::GpsCompass
-            },
+            }),
         ),
         "gps-free" => (
             crate::paths::existing(std::path::Path::new(GPS_FREE_WEIGHTS), "GPS-free weights")?,
-            GoalArg::Vo,
+            Some(GoalArg::Vo),
         ),
         folder => {
             let dir = crate::paths::existing(std::path::Path::new(folder), "policy weights folder")
@@ -148,19 +142,21 @@ fn make_agent(a: &Args) -> Result<(Box<dyn Agent>, Option<String>)> {
                         "--agent {folder}: not `gps-free`, `dropin`, `oracle`, `expert` or a folder"
                     )
                 })?;
-            let goal = match crate::policy::config::PolicyMeta::load(&dir.join("policy.json"))?
-                .goal_sensor
-            {
-                crate::policy::config::GoalSensor::GpsCompass => GoalArg::GpsCompass,
-                crate::policy::config::GoalSensor::Vo => GoalArg::Vo,
-            };
-            (dir, goal)
+            (dir, None)
         }
     };
-    let vo_weights = match &a.vo {
-        Some(vo) => vo.clone(),
-        None if a.agent == "dropin" => PathBuf::from(DEFAULT_VO),
-        None => trained_vo(&dir)?.unwrap_or_else(|| PathBuf::from(DEFAULT_VO)),
+    // A folder's goal sensor and (for a VO goal) the VO it was fine-tuned with, from its
+    // `policy.json`: a policy fine-tuned on one VO is evaluated on that VO unless `--vo` says
+    // otherwise (the drop-in agent keeps the shipped VO).
+    let meta = crate::policy::config::PolicyMeta::load(&dir.join("policy.json"))?;
+    let default_goal = default_goal.unwrap_or(match meta.goal_sensor {
+        crate::policy::config::GoalSensor::GpsCompass => GoalArg::GpsCompass,
+        crate::policy::config::GoalSensor::Vo => GoalArg::Vo,
+    });
+    let vo_weights = match (&a.vo, meta.vo) {
+        (Some(vo), _) => vo.clone(),
+        (None, Some(trained)) if a.agent != "dropin" => trained.weights,
+        (None, _) => PathBuf::from(DEFAULT_VO),
     };
     // `oracle` is the shipped GPS+compass baseline; another folder trained on the true pose is
     // named for its goal sensor, so an evaluation line never passes it off as the shipped one.
