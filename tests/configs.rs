@@ -188,6 +188,10 @@ fn policy_overlays_change_only_their_keys() {
             "table2-9-rgbd-rgbde-aim-cpu",
             "assets/vo/baselines/cpu-regression",
         ),
+        (
+            "table2-13-rgbde-rgbde-cpnet-aim-cpu",
+            "assets/vo/table2/13-rgbde-rgbde-cpnet-distilled",
+        ),
     ] {
         let c = TrainPolicyConfig::load(&dir.join(format!("{row}.toml"))).unwrap();
         let mut expected = base.clone();
@@ -196,6 +200,13 @@ fn policy_overlays_change_only_their_keys() {
         assert_eq!(c, expected, "{row}");
         assert!(root().join(vo).join("model.safetensors").is_file(), "{vo}");
     }
+    // The oracle's fourth run: run 2's PPO again, longer, from the shipped weights.
+    let mut expected = TrainPolicyConfig::load(&dir.join("oracle-cpu-ppo.toml")).unwrap();
+    expected.train.seed = 4;
+    expected.train.init = Some("assets/policy/oracle-cpu/model.safetensors".into());
+    expected.phase[0].frames = 614_400;
+    let ppo2 = TrainPolicyConfig::load(&dir.join("oracle-cpu-ppo2.toml")).unwrap();
+    assert_eq!(ppo2, expected);
     let tmp = tempfile::tempdir().unwrap();
     let p = tmp.path().join("bad.toml");
     let base_path = dir.join("finetune-joint-cpu.toml");
