@@ -241,7 +241,7 @@ fn an_overlay_unsets_the_aim() {
         TrainPolicyConfig::load(&p).map_err(|e| format!("{e:#}"))
     };
     let e = overlay(&format!("base = {base:?}\nunset = [\"net.aimm\"]\n")).unwrap_err();
-    assert!(e.contains("net.aimm") && e.contains("aimm"), "{e}");
+    assert!(e.contains("net.aimm") && e.contains("no key `aimm`"), "{e}");
     let e = overlay(&format!("base = {base:?}\nunset = \"net.aim\"\n")).unwrap_err();
     assert!(e.contains("array of dotted keys"), "{e}");
     let e = overlay("unset = [\"net.aim\"]\n").unwrap_err();
