@@ -62,8 +62,7 @@ fn unset_keys(unset: Option<toml::Value>) -> Result<Vec<String>> {
 
 /// Removes the dotted `key` from `table`; an error where the base has no such key.
 fn remove(table: &mut toml::Table, key: &str) -> Result<()> {
-    let mut parts: Vec<&str> = key.split('.').collect();
-    let leaf = parts.pop().unwrap_or_default();
+    let (parts, leaf) = split_key(key)?;
     let mut t = table;
     for p in parts {
         t = t
@@ -74,6 +73,15 @@ fn remove(table: &mut toml::Table, key: &str) -> Result<()> {
     t.remove(leaf)
         .map(drop)
         .with_context(|| format!("the base has no key `{leaf}` there"))
+}
+
+/// A dotted key's tables and its leaf (`train.lr`: `[train]`, `lr`); an error for an empty leaf.
+fn split_key(key: &str) -> Result<(Vec<&str>, &str)> {
+    let mut parts: Vec<&str> = key.split('.').collect();
+    match parts.pop() {
+        Some(leaf) if !leaf.is_empty() => Ok((parts, leaf)),
+        _ => bail!("empty key"),
+    }
 }
 
 /// Merges `over` into `base`: tables recursively, any other value replaces.
@@ -90,11 +98,7 @@ pub fn merge(base: &mut toml::Table, over: toml::Table) {
 
 /// Sets the dotted `key` (e.g. `train.lr`) to `value`, creating tables on the way.
 pub fn set(table: &mut toml::Table, key: &str, value: toml::Value) -> Result<()> {
-    let mut parts: Vec<&str> = key.split('.').collect();
-    let leaf = parts.pop().filter(|l| !l.is_empty());
-    let Some(leaf) = leaf else {
-        bail!("empty key");
-    };
+    let (parts, leaf) = split_key(key)?;
     let mut t = table;
     for p in parts {
         let next = t
