@@ -1,5 +1,7 @@
-//! The shipped GPS+compass oracle (`assets/policy/oracle-cpu/`) loads, is labelled as the
-//! baseline it is, stays compact, and runs as `uvonav eval --agent oracle`; the shipped GPS-free
+//! The shipped GPS+compass oracle (`assets/policy/oracle-cpu-collision/`) loads, is labelled as
+//! the baseline it is, reads the collision bit, stays compact, and runs as `uvonav eval --agent
+//! oracle`; the policy the GPS-free agent was fine-tuned from (`assets/policy/oracle-cpu/`)
+//! stays compact and runs as `--agent dropin`; the shipped GPS-free
 //! agent (`assets/policy/gps-free-cpu/`) reads the VO's goal, holds an AIM and is `uvonav eval`'s
 //! default.
 
@@ -23,11 +25,16 @@ fn shipped(name: &str) -> serde_json::Value {
 
 #[test]
 fn the_shipped_oracle_loads_and_evaluates() {
-    let meta = shipped("oracle-cpu");
+    let meta = shipped("oracle-cpu-collision");
     assert_eq!(
         meta["goal_sensor"], "gps-compass",
         "the oracle reads GPS+compass"
     );
+    assert_eq!(
+        meta["net"]["collision_input"], true,
+        "and its collision bit"
+    );
+    assert_eq!(shipped("oracle-cpu")["goal_sensor"], "gps-compass");
     let tmp = tempfile::tempdir().unwrap();
     let o = tmp.path().join("o");
     let stdout = uvonav_ok(&[
@@ -42,6 +49,21 @@ fn the_shipped_oracle_loads_and_evaluates() {
         o.to_str().unwrap(),
     ]);
     assert!(stdout.starts_with("eval val oracle: SR "), "{stdout}");
+    let d = tmp.path().join("d");
+    let stdout = uvonav_ok(&[
+        "--quiet",
+        "eval",
+        "--agent",
+        "dropin",
+        "--vo-refine",
+        "0",
+        "--limit",
+        "1",
+        "--deterministic",
+        "--out",
+        d.to_str().unwrap(),
+    ]);
+    assert!(stdout.starts_with("eval val dropin: SR "), "{stdout}");
 }
 
 #[test]

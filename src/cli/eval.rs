@@ -18,9 +18,9 @@ use std::path::PathBuf;
 #[derive(Parser)]
 pub struct Args {
     /// `gps-free` (the shipped GPS-free agent: the oracle fine-tuned with the VO's goal and the
-    /// AIM), `dropin` (GPS-free: the shipped oracle policy with the VO's dead-reckoned goal, not
-    /// fine-tuned: the paper's drop-in agent), `oracle` (BASELINE with the true pose: the
-    /// shipped GPS+compass policy), `expert` (BASELINE with the true pose: the shortest-path
+    /// AIM), `dropin` (GPS-free: the GPS+compass policy the shipped GPS-free agent was
+    /// fine-tuned from, with the VO's dead-reckoned goal, not fine-tuned: the paper's drop-in
+    /// agent), `oracle` (BASELINE with the true pose: the shipped GPS+compass policy), `expert` (BASELINE with the true pose: the shortest-path
     /// follower under the same actuation noise, the ceiling for any policy) or a policy
     /// weights folder.
     #[arg(long, default_value = "gps-free")]
@@ -97,8 +97,11 @@ pub struct Args {
     out: Option<PathBuf>,
 }
 
-/// The shipped GPS+compass oracle's weights folder.
-pub const ORACLE_WEIGHTS: &str = "assets/policy/oracle-cpu";
+/// The shipped GPS+compass oracle's weights folder (`--agent oracle`).
+pub const ORACLE_WEIGHTS: &str = "assets/policy/oracle-cpu-collision";
+/// The GPS+compass policy the shipped GPS-free agent was fine-tuned from (`--agent dropin`: the
+/// paper's drop-in agent is that policy on the VO's goal, not fine-tuned).
+pub const DROPIN_WEIGHTS: &str = "assets/policy/oracle-cpu";
 /// The shipped GPS-free agent's weights folder (the oracle fine-tuned with the VO and the AIM).
 pub const GPS_FREE_WEIGHTS: &str = "assets/policy/gps-free-cpu";
 /// The shipped stage-I VO: the `vo` goal's VO where neither `--vo` nor the policy names one.
@@ -123,13 +126,13 @@ fn make_agent(a: &Args) -> Result<(Box<dyn Agent>, Option<String>)> {
             );
             return Ok((Box::new(ExpertAgent::default()), None));
         }
-        "oracle" | "dropin" => (
+        "oracle" => (
             crate::paths::existing(std::path::Path::new(ORACLE_WEIGHTS), "oracle weights")?,
-            Some(if a.agent == "dropin" {
-                GoalArg::Vo
-            } else {
-                GoalArg::GpsCompass
-            }),
+            Some(GoalArg::GpsCompass),
+        ),
+        "dropin" => (
+            crate::paths::existing(std::path::Path::new(DROPIN_WEIGHTS), "drop-in weights")?,
+            Some(GoalArg::Vo),
         ),
         "gps-free" => (
             crate::paths::existing(std::path::Path::new(GPS_FREE_WEIGHTS), "GPS-free weights")?,

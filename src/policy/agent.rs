@@ -8,12 +8,12 @@
 //! with the VO's goal is the paper's drop-in agent (Table II, without fine-tuning).
 
 use super::config::{GoalSensor, PolicyMeta};
-use super::net::AimInputs;
-use super::obs::{action_id, choose, goal_features, normalise_depth, StepTensors};
+use super::obs::{
+    action_id, choose, goal_features, normalise_depth, ExtraRows, ExtraTensors, StepTensors,
+};
 use super::vo_goal::VoGoalSensor;
 use super::{PolicyNet, RecurrentState};
 use crate::eval::agent::{Agent, Observation};
-use crate::eval::drift::goal_point;
 use anyhow::{Context, Result};
 use candle_core::{DType, Device};
 use candle_nn::{VarBuilder, VarMap};
@@ -220,26 +220,10 @@ impl Agent for PolicyAgent {
             (cam.height, cam.width),
             &self.dev,
         )?;
-        // The AIM's inputs: the collision flag and the place code of the static start goal.
-        let aim = match &self.net.aim {
-            Some(a) => {
-                let collided: Vec<u32> = obs.iter().map(|o| o.proprio.collided as u32).collect();
-                let place: Vec<f32> = obs
-                    .iter()
-                    .flat_map(|o| a.place.code(goal_point(o.proprio.pointgoal)))
-                    .collect();
-                Some((
-                    candle_core::Tensor::from_vec(collided, n, &self.dev)?,
-                    candle_core::Tensor::from_vec(place, (n, a.place.len()), &self.dev)?,
-                ))
-            }
-            None => None,
-        };
+        let props: Vec<_> = obs.iter().map(|o| o.proprio).collect();
+        let extra = ExtraTensors::new(&ExtraRows::of(&self.net, &props), n, &self.dev)?;
         let mut input = x.input();
-        input.aim = aim.as_ref().map(|(c, p)| AimInputs {
-            collided: c,
-            start_place: p,
-        });
+        extra.fill(&mut input);
         let state = self.state.as_ref().expect("made above");
         let out = self.net.forward(&input, state)?;
         let logits = out.logits.reshape((n, ()))?.to_vec2::<f32>()?;

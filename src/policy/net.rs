@@ -32,6 +32,12 @@ pub struct PolicyConfig {
     pub aim_features: usize,
     pub hidden: usize,
     pub layers: usize,
+    /// Whether the policy reads the collision bit of its previous step: a learned vector
+    /// (`action_features` wide, zero at initialisation) added to the previous-action
+    /// embedding where that step collided. The brief's agent sees that bit; zero at
+    /// initialisation, weights trained without it load unchanged in function.
+    #[serde(default, skip_serializing_if = "std::ops::Not::not")]
+    pub collision_input: bool,
     /// The action integration model whose F_a the LSTM reads (`aim_features` wide).
     #[serde(default, skip_serializing_if = "Option::is_none")]
     pub aim: Option<AimConfig>,
@@ -52,6 +58,7 @@ impl Default for PolicyConfig {
             aim_features: 0,
             hidden: 512,
             layers: 2,
+            collision_input: false,
             aim: None,
         }
     }
@@ -72,15 +79,18 @@ pub struct PolicyInput<'a> {
     pub prev_action: &'a Tensor,
     /// (T, B) f32: 1 where the LSTM state is reset before the step (an episode starts).
     pub resets: &'a Tensor,
-    /// The AIM's inputs beside the previous action, when the config has an AIM.
+    /// (T * B,) u32: 1 where the previous step collided (0 at an episode's start); needed
+    /// where the policy reads collisions ([`PolicyNet::reads_collisions`]).
+    pub collided: Option<&'a Tensor>,
+    /// The AIM's inputs beside the previous action and the collision bit, when the config
+    /// has an AIM.
     pub aim: Option<AimInputs<'a>>,
 }
 
-/// What the AIM reads besides the previous action (time-major rows as the policy's).
+/// What the AIM reads besides the previous action and the collision bit (time-major rows as
+/// the policy's).
 #[derive(Clone, Copy)]
 pub struct AimInputs<'a> {
-    /// (T * B,) u32: 1 where the previous step collided.
-    pub collided: &'a Tensor,
     /// (T * B, place cells) f32: the place code of each row's episode start (the static
     /// start-relative goal), read where an episode starts.
     pub start_place: &'a Tensor,
@@ -169,6 +179,8 @@ pub struct PolicyNet {
     visual: Linear,
     goal: Linear,
     action: Embedding,
+    /// (action_features,): added to the previous-action embedding where that step collided.
+    collision: Option<Tensor>,
     lstm: Vec<LstmLayer>,
     actor: Linear,
     critic: Linear,
@@ -199,6 +211,15 @@ impl PolicyNet {
         let visual = linear(vb.pp("visual.fc"), channels * gh * gw, cfg.visual_features)?;
         let goal = linear(vb.pp("goal"), 3, cfg.goal_features)?;
         let action = candle_nn::embedding(ACTIONS + 1, cfg.action_features, vb.pp("prev_action"))?;
+        let collision = if cfg.collision_input {
+            Some(vb.get_with_hints(
+                cfg.action_features,
+                "prev_collision",
+                candle_nn::Init::Const(0.0),
+            )?)
+        } else {
+            None
+        };
         let aim = match &cfg.aim {
             Some(a) => {
                 if a.features != cfg.aim_features {
@@ -241,6 +262,7 @@ impl PolicyNet {
             visual,
             goal,
             action,
+            collision,
             lstm,
             actor: linear(vb.pp("actor"), cfg.hidden, ACTIONS)?,
             critic: linear(vb.pp("critic"), cfg.hidden, 1)?,
@@ -254,6 +276,25 @@ impl PolicyNet {
         let y = self.encoder.forward(&x)?;
         let y = conv_norm(&self.compress, &self.compress_norm, &y, true)?;
         self.visual.forward(&y.flatten_from(1)?)?.relu()
+    }
+
+    /// Whether [`PolicyInput::collided`] must be given: the AIM or `collision_input` reads it.
+    pub fn reads_collisions(&self) -> bool {
+        self.aim.is_some() || self.collision.is_some()
+    }
+
+    /// The previous-action feature: its embedding, plus the collision vector where that step
+    /// collided.
+    fn previous_action(&self, x: &PolicyInput) -> Result<Tensor> {
+        let emb = self.action.forward(x.prev_action)?;
+        match (&self.collision, x.collided) {
+            (None, _) => Ok(emb),
+            (Some(w), Some(c)) => {
+                let c = c.to_dtype(emb.dtype())?.unsqueeze(1)?;
+                emb + c.broadcast_mul(&w.unsqueeze(0)?)?
+            }
+            (Some(_), None) => candle_core::bail!("a policy with collision_input needs collided"),
+        }
     }
 
     /// Runs T steps of B environments from `state`.
@@ -276,20 +317,19 @@ impl PolicyNet {
         } else {
             visual
         };
-        let mut feats = vec![
-            visual,
-            self.goal.forward(x.goal)?,
-            self.action.forward(x.prev_action)?,
-        ];
+        let mut feats = vec![visual, self.goal.forward(x.goal)?, self.previous_action(x)?];
         // The AIM over the same rows, from its part of the state; F_a enters the policy
         // detached unless `aim.joint` (the authors' code: the policy gradient does not reach
         // the AIM, which learns from L_vc alone).
         let aim = match (&self.aim, x.aim, &state.aim) {
             (Some(net), Some(inp), Some(s)) => {
+                let collided = x.collided.ok_or_else(|| {
+                    candle_core::Error::Msg("a policy with an AIM needs collided".into())
+                })?;
                 let out = net.forward(
                     &AimInput {
                         prev_action: x.prev_action,
-                        collided: inp.collided,
+                        collided,
                         resets: x.resets,
                         start_place: inp.start_place,
                     },
@@ -375,6 +415,7 @@ mod tests {
             aim_features: 0,
             hidden: 16,
             layers: 2,
+            collision_input: false,
             aim: None,
         };
         let vb = VarBuilder::from_backend(
@@ -416,6 +457,7 @@ mod tests {
             goal: &g,
             prev_action: &p,
             resets: &r,
+            collided: None,
             aim: None,
         };
         let s = RecurrentState::zeros(&cfg, 2, &Device::Cpu).unwrap();
@@ -441,6 +483,7 @@ mod tests {
                 goal: &g,
                 prev_action: &p,
                 resets: &r,
+                collided: None,
                 aim: None,
             };
             let whole = net.forward(&x, &s0).unwrap();
@@ -454,6 +497,7 @@ mod tests {
                     goal: &gk,
                     prev_action: &pk,
                     resets: &rk,
+                    collided: None,
                     aim: None,
                 };
                 let o = net.forward(&xk, &s).unwrap();
@@ -478,6 +522,7 @@ mod tests {
                 goal: &g,
                 prev_action: &p,
                 resets: r,
+                collided: None,
                 aim: None,
             };
             net.forward(&x, &s).unwrap().logits
@@ -491,6 +536,88 @@ mod tests {
             close(&a.get(2).unwrap(), &c.get(2).unwrap()) > 1e-4,
             "after it"
         );
+    }
+
+    /// A policy that reads the collision bit, loaded from weights trained without it, computes
+    /// what they computed (the collision vector starts at zero) whatever the bits; once that
+    /// vector is non-zero, a collided row's outputs change and the others' (before any
+    /// collision reaches them through the LSTM) do not. Without `collided` it refuses.
+    #[test]
+    fn the_collision_input_starts_neutral_and_then_reads_the_bit() {
+        let (old, cfg) = tiny();
+        let dir = tempfile::tempdir().unwrap();
+        let file = dir.path().join("old.safetensors");
+        let old_vm = VarMap::new();
+        let old_net = PolicyNet::new(
+            VarBuilder::from_backend(
+                Box::new(SeededVarMap::new(old_vm.clone(), 5)),
+                DType::F32,
+                Device::Cpu,
+            ),
+            &cfg,
+        )
+        .unwrap();
+        old_vm.save(&file).unwrap();
+        let new_cfg = PolicyConfig {
+            collision_input: true,
+            ..cfg.clone()
+        };
+        let vm = VarMap::new();
+        let net = PolicyNet::new(
+            VarBuilder::from_backend(
+                Box::new(SeededVarMap::new(vm.clone(), 9)),
+                DType::F32,
+                Device::Cpu,
+            ),
+            &new_cfg,
+        )
+        .unwrap();
+        let fresh = crate::nn::io::load_into_widening(
+            &vm,
+            &file,
+            "test",
+            &["prev_collision"],
+            &Device::Cpu,
+        )
+        .unwrap();
+        assert_eq!(fresh, vec!["prev_collision".to_string()]);
+        let (t, b) = (3, 2);
+        let (d, g, p, r) = inputs(t, b, vec![1.0, 1.0, 0.0, 0.0, 0.0, 0.0]);
+        // Environment 0 collides at step 1 only; environment 1 never.
+        let coll = Tensor::from_vec(vec![0u32, 0, 1, 0, 0, 0], t * b, &Device::Cpu).unwrap();
+        let x = |c| PolicyInput {
+            depth: &d,
+            goal: &g,
+            prev_action: &p,
+            resets: &r,
+            collided: c,
+            aim: None,
+        };
+        let s = RecurrentState::zeros(&cfg, b, &Device::Cpu).unwrap();
+        let before = old_net.forward(&x(None), &s).unwrap().logits;
+        assert!(close(&before, &old.forward(&x(None), &s).unwrap().logits) < 1e-6);
+        let loaded = net.forward(&x(Some(&coll)), &s).unwrap().logits;
+        assert!(close(&before, &loaded) < 1e-6, "neutral at first");
+        assert!(net.forward(&x(None), &s).is_err(), "collided is required");
+        vm.data().lock().unwrap()["prev_collision"]
+            .set(&Tensor::ones(cfg.action_features, DType::F32, &Device::Cpu).unwrap())
+            .unwrap();
+        let after = net.forward(&x(Some(&coll)), &s).unwrap().logits;
+        let at = |l: &Tensor, t: usize, b: usize| l.get(t).unwrap().get(b).unwrap();
+        assert!(
+            close(&at(&before, 0, 0), &at(&after, 0, 0)) < 1e-6,
+            "before it collides"
+        );
+        assert!(
+            close(&at(&before, 1, 0), &at(&after, 1, 0)) > 1e-4,
+            "where it collided"
+        );
+        for t in 0..3 {
+            assert!(
+                close(&at(&before, t, 1), &at(&after, t, 1)) < 1e-6,
+                "never collided"
+            );
+        }
     }
 
     /// F_a is detached by default (the AIM learns from L_vc alone); with `aim.joint` the policy's
@@ -530,8 +657,8 @@ mod tests {
                 goal: &g,
                 prev_action: &p,
                 resets: &r,
+                collided: Some(&collided),
                 aim: Some(AimInputs {
-                    collided: &collided,
                     start_place: &start_place,
                 }),
             };

@@ -2,9 +2,11 @@
 //! [0, `MAX_DEPTH_M`], divided by it) after its holes are filled, the goal as
 //! [rho, cos phi, sin phi], the previous action.
 
-use super::net::NO_ACTION;
+use super::net::{AimInputs, PolicyInput, PolicyNet, NO_ACTION};
+use crate::eval::drift::goal_point;
 use candle_core::{Device, Result, Tensor};
 use sim::agent::Action;
+use sim::env::Proprio;
 
 /// habitat's depth sensor range for PointNav (`max_depth` 10 m, `normalize_depth`).
 pub const MAX_DEPTH_M: f32 = 10.0;
@@ -69,8 +71,63 @@ impl StepTensors {
             goal: &self.goal,
             prev_action: &self.prev_action,
             resets: &self.resets,
+            collided: None,
             aim: None,
         }
+    }
+}
+
+/// What a policy reads beyond depth, goal and previous action, as rows of a batch end to end:
+/// the collision flags of the previous steps (where the policy reads them: an AIM or
+/// `collision_input`) and the AIM's place codes of the static start-relative goal (the agent's
+/// own inputs, no true pose).
+pub struct ExtraRows {
+    pub collided: Option<Vec<u32>>,
+    pub place: Option<Vec<f32>>,
+}
+
+impl ExtraRows {
+    /// The rows of a batch from each environment's proprioception.
+    pub fn of(net: &PolicyNet, props: &[Proprio]) -> Self {
+        Self {
+            collided: net
+                .reads_collisions()
+                .then(|| props.iter().map(|p| p.collided as u32).collect()),
+            place: net.aim.as_ref().map(|aim| {
+                props
+                    .iter()
+                    .flat_map(|p| aim.place.code(goal_point(p.pointgoal)))
+                    .collect()
+            }),
+        }
+    }
+}
+
+/// [`ExtraRows`] as the tensors the policy takes.
+pub struct ExtraTensors {
+    collided: Option<Tensor>,
+    place: Option<Tensor>,
+}
+
+impl ExtraTensors {
+    /// The tensors of `n` rows.
+    pub fn new(rows: &ExtraRows, n: usize, dev: &Device) -> Result<Self> {
+        Ok(Self {
+            collided: match &rows.collided {
+                Some(c) => Some(Tensor::from_vec(c.clone(), n, dev)?),
+                None => None,
+            },
+            place: match &rows.place {
+                Some(p) => Some(Tensor::from_vec(p.clone(), (n, p.len() / n.max(1)), dev)?),
+                None => None,
+            },
+        })
+    }
+
+    /// Sets the collision flags and the AIM's inputs of `input`.
+    pub fn fill<'a>(&'a self, input: &mut PolicyInput<'a>) {
+        input.collided = self.collided.as_ref();
+        input.aim = self.place.as_ref().map(|p| AimInputs { start_place: p });
     }
 }
 

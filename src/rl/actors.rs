@@ -2,13 +2,12 @@
 //! (and, DAgger's beta, the geodesic expert), one rollout at a time into the rollout storage,
 //! and the window of finished episodes the log reports.
 
-use super::envs::{aim_rows, aim_tensors, observe, step_values, vo_yaw, Envs};
+use super::envs::{extra_rows, observe, step_values, vo_yaw, Envs};
 use super::run_folder::Finished;
 use super::storage::RolloutStorage;
 use crate::eval::drift::goal_point;
 use crate::policy::config::GoalSensor;
-use crate::policy::net::AimInputs;
-use crate::policy::obs::{choose, StepTensors};
+use crate::policy::obs::{choose, ExtraTensors, StepTensors};
 use crate::policy::{PolicyNet, RecurrentState};
 use anyhow::Result;
 use candle_core::{Device, Tensor};
@@ -73,9 +72,11 @@ impl Actors<'_> {
                 self.hw,
                 &self.dev,
             )?;
-            let rows = aim_rows(net, &self.envs, &all);
-            if let (Some((c, p)), Some(a)) = (&rows, &net.aim) {
+            let rows = extra_rows(net, &self.envs, &all);
+            if let Some(c) = &rows.collided {
                 storage.collided[row..row + n].copy_from_slice(c);
+            }
+            if let (Some(p), Some(a)) = (&rows.place, &net.aim) {
                 let cells = a.place.len();
                 storage.start_place[row * cells..(row + n) * cells].copy_from_slice(p);
                 for i in 0..n {
@@ -86,14 +87,9 @@ impl Actors<'_> {
                     storage.head_target[row + i] = hc;
                 }
             }
-            let aim = rows
-                .map(|(c, p)| aim_tensors(c, p, &self.dev))
-                .transpose()?;
+            let extra = ExtraTensors::new(&rows, n, &self.dev)?;
             let mut input = x.input();
-            input.aim = aim.as_ref().map(|(c, p)| AimInputs {
-                collided: c,
-                start_place: p,
-            });
+            extra.fill(&mut input);
             let o = net.forward(&input, &self.rec)?;
             self.rec = o.state.detach();
             let logits = o.logits.reshape((n, ()))?.to_vec2::<f32>()?;

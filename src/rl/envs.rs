@@ -3,12 +3,12 @@
 //! run's sensor noise on their frames (`[env] noise`), and the policy's (and the AIM's) inputs
 //! read out of them for the goal sensor of the run.
 
-use crate::eval::drift::goal_point;
 use crate::eval::episodes::EpisodeSet;
 use crate::eval::Sensors;
 use crate::policy::config::GoalSensor;
-use crate::policy::net::AimInputs;
-use crate::policy::obs::{action_id, goal_features, normalise_depth, StepTensors};
+use crate::policy::obs::{
+    action_id, goal_features, normalise_depth, ExtraRows, ExtraTensors, StepTensors,
+};
 use crate::policy::vo_goal::VoGoalSensor;
 use crate::policy::{PolicyNet, RecurrentState};
 use anyhow::Result;
@@ -224,48 +224,13 @@ pub(super) fn observe(
     }
 }
 
-/// The AIM's inputs of the environments `which` beside the previous action: the collision flag
-/// and the place code of the static start-relative goal (the agent's own inputs, no true pose).
-pub(super) fn aim_inputs(
-    net: &PolicyNet,
-    envs: &Envs,
-    which: &[usize],
-    dev: &Device,
-) -> Result<Option<(Tensor, Tensor)>> {
-    aim_rows(net, envs, which)
-        .map(|(c, p)| aim_tensors(c, p, dev))
-        .transpose()
-}
-
-/// [`aim_inputs`] as plain rows: the collision flags and the start place codes, end to end.
-pub(super) fn aim_rows(
-    net: &PolicyNet,
-    envs: &Envs,
-    which: &[usize],
-) -> Option<(Vec<u32>, Vec<f32>)> {
-    let aim = net.aim.as_ref()?;
-    let mut collided = Vec::with_capacity(which.len());
-    let mut place = Vec::with_capacity(which.len() * aim.place.len());
-    for &i in which {
-        let p = envs.batch.envs[i].proprio();
-        collided.push(p.collided as u32);
-        place.extend(aim.place.code(goal_point(p.pointgoal)));
-    }
-    Some((collided, place))
-}
-
-/// The rows of [`aim_rows`] as the tensors the policy takes.
-pub(super) fn aim_tensors(
-    collided: Vec<u32>,
-    place: Vec<f32>,
-    dev: &Device,
-) -> Result<(Tensor, Tensor)> {
-    let k = collided.len();
-    let cells = place.len() / k.max(1);
-    Ok((
-        Tensor::from_vec(collided, k, dev)?,
-        Tensor::from_vec(place, (k, cells), dev)?,
-    ))
+/// [`ExtraRows`] of the environments `which`.
+pub(super) fn extra_rows(net: &PolicyNet, envs: &Envs, which: &[usize]) -> ExtraRows {
+    let props: Vec<_> = which
+        .iter()
+        .map(|&i| envs.batch.envs[i].proprio())
+        .collect();
+    ExtraRows::of(net, &props)
 }
 
 /// Values (and the state they leave) of one step for the environments `which`.
@@ -285,12 +250,9 @@ pub(super) fn step_values(
     let x = StepTensors::new(d, g, p, vec![0.0; n], (cam.height, cam.width), dev)?;
     let idx = Tensor::from_vec(which.iter().map(|&i| i as u32).collect::<Vec<_>>(), n, dev)?;
     let sub = state.select(&idx)?;
-    let aim = aim_inputs(net, envs, which, dev)?;
+    let extra = ExtraTensors::new(&extra_rows(net, envs, which), n, dev)?;
     let mut input = x.input();
-    input.aim = aim.as_ref().map(|(c, p)| AimInputs {
-        collided: c,
-        start_place: p,
-    });
+    extra.fill(&mut input);
     let out = net.forward(&input, &sub)?;
     Ok(out.values.flatten_all()?.to_vec1::<f32>()?)
 }

@@ -29,6 +29,7 @@ struct Stored {
     depth: Vec<u16>,
     goal: Vec<f32>,
     prev_action: Vec<u32>,
+    collided: Vec<u32>,
     expert: Vec<u32>,
     terminated: Vec<Vec<bool>>,
     truncated: Vec<Vec<bool>>,
@@ -80,6 +81,7 @@ impl Replay {
                 .collect(),
             goal: r.goal.clone(),
             prev_action: r.prev_action.clone(),
+            collided: r.collided.clone(),
             expert: r.expert.clone(),
             terminated: r.terminated.clone(),
             truncated: r.truncated.clone(),
@@ -115,6 +117,7 @@ impl Replay {
         }
         out.goal.copy_from_slice(&s.goal);
         out.prev_action.copy_from_slice(&s.prev_action);
+        out.collided.copy_from_slice(&s.collided);
         out.expert.copy_from_slice(&s.expert);
         out.actions.copy_from_slice(&s.expert);
         out.log_probs.fill(0.0);

@@ -373,20 +373,30 @@ impl Model {
             None => {
                 if let Some(init) = &cfg.train.init {
                     let path = crate::paths::existing(init, "train.init weights")?;
+                    // The initial weights may have no AIM (it starts from its seeded
+                    // initialisation and the LSTM's weights on F_a from zero) and no collision
+                    // vector (it starts at zero): the loaded network's function is unchanged.
+                    let mut fresh = vec![];
                     if cfg.net.aim.is_some() {
-                        // The initial weights may have no AIM: it starts from its seeded
-                        // initialisation and the LSTM's weights on F_a from zero.
+                        fresh.push("aim.");
+                    }
+                    if cfg.net.collision_input {
+                        fresh.push("prev_collision");
+                    }
+                    if !fresh.is_empty() {
                         let new = crate::nn::io::load_into_widening(
                             &vm,
                             &path,
                             "initial policy weights",
-                            "aim.",
+                            &fresh,
                             dev,
                         )?;
                         if !new.is_empty() {
                             eprintln!(
-                                "train-policy: {} tensors not in the initial weights start fresh (the AIM; the LSTM's F_a inputs at zero)",
-                                new.len()
+                                "train-policy: {} tensors not in the initial weights start fresh ({}; widened inputs at zero): {}",
+                                new.len(),
+                                fresh.join(", "),
+                                new.join(", ")
                             );
                         }
                     } else {

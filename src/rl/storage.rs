@@ -26,7 +26,7 @@ pub struct RolloutStorage {
     pub values: Vec<f32>,
     /// (T * N) the expert's action at the step (imitation label; DAgger).
     pub expert: Vec<u32>,
-    /// (T * N) 1 where the previous step collided (the AIM's input).
+    /// (T * N) 1 where the previous step collided (read by an AIM or `collision_input`).
     pub collided: Vec<u32>,
     /// Place cells of the AIM (0: none, and the three fields below stay empty).
     pub place_cells: usize,

@@ -146,9 +146,12 @@ pub fn update_dist(
                 .collect();
             let resets = Tensor::from_vec(resets, (t_len, m), dev)?;
             let state = rollout.start_state_of(envs)?;
+            let collided = match net.reads_collisions() {
+                true => Some(rollout.gather_u32(&rollout.collided, envs, dev)?),
+                false => None,
+            };
             let aim_in = match net.aim {
                 Some(_) => Some((
-                    rollout.gather_u32(&rollout.collided, envs, dev)?,
                     rollout.gather_f32(&rollout.start_place, rollout.place_cells, envs, dev)?,
                     rollout.gather_u32(&rollout.place_target, envs, dev)?,
                     rollout.gather_u32(&rollout.head_target, envs, dev)?,
@@ -161,10 +164,10 @@ pub fn update_dist(
                     goal: &goal,
                     prev_action: &prev,
                     resets: &resets,
-                    aim: aim_in.as_ref().map(|(c, p, _, _)| AimInputs {
-                        collided: c,
-                        start_place: p,
-                    }),
+                    collided: collided.as_ref(),
+                    aim: aim_in
+                        .as_ref()
+                        .map(|(p, _, _)| AimInputs { start_place: p }),
                 },
                 &state,
                 cfg.freeze_visual,
@@ -208,7 +211,7 @@ pub fn update_dist(
                 loss = (loss + (&ce * cfg.imitation_weight)?)?;
             }
             // L_vc: the AIM against the cells of the VO-integrated pose.
-            if let (Some(aim), Some(o), Some((_, _, pt, ht))) = (&net.aim, &out.aim, &aim_in) {
+            if let (Some(aim), Some(o), Some((_, pt, ht))) = (&net.aim, &out.aim, &aim_in) {
                 let (vc, place, head) = aim.loss(o, pt, ht)?;
                 loss = (loss + vc)?;
                 stats.place_ce += place.to_scalar::<f32>()?;

@@ -29,6 +29,7 @@ fn tiny_net() -> (VarMap, PolicyNet) {
         aim_features: 0,
         hidden: 16,
         layers: 1,
+        collision_input: false,
         aim: None,
     };
     let vm = VarMap::new();
@@ -354,6 +355,7 @@ fn the_gradient_norm_clip_scales_to_the_limit() {
                 goal: &goal,
                 prev_action: &prev,
                 resets: &resets,
+                collided: None,
                 aim: None,
             },
             &st.start_state_of(&envs).unwrap(),

@@ -82,6 +82,7 @@ pub fn run(a: &Args) -> Result<()> {
         goal: &goal,
         prev_action: &prev,
         resets: &resets,
+        collided: None,
         aim: None,
     };
     let mut state = RecurrentState::zeros(&cfg, n, &dev)?;
@@ -162,6 +163,7 @@ pub fn run(a: &Args) -> Result<()> {
                 goal: &g,
                 prev_action: &p,
                 resets: &r,
+                collided: None,
                 aim: None,
             },
             &s0,
