@@ -1,6 +1,6 @@
 //! The shipped GPS+compass oracle (`assets/policy/oracle-cpu-collision/`) loads, is labelled as
 //! the baseline it is, reads the collision bit, stays compact, and runs as `uvonav eval --agent
-//! oracle`; the policy the GPS-free agent was fine-tuned from (`assets/policy/oracle-cpu/`)
+//! oracle`; the oracle before it (`assets/policy/oracle-cpu/`, the start of the Table II runs)
 //! stays compact and runs as `--agent dropin`; the shipped GPS-free
 //! agent (`assets/policy/gps-free-cpu/`) reads the VO's goal, holds an AIM and is `uvonav eval`'s
 //! default.
@@ -71,6 +71,10 @@ fn the_shipped_gps_free_agent_is_the_default_and_reads_the_vo() {
     let meta = shipped("gps-free-cpu");
     assert_eq!(meta["goal_sensor"], "vo", "GPS-free: the VO's goal");
     assert_eq!(meta["net"]["aim_features"], 32, "the AIM feeds the policy");
+    assert_eq!(
+        meta["net"]["collision_input"], true,
+        "fine-tuned from the oracle"
+    );
     assert_eq!(
         meta["vo"]["walls"], true,
         "fine-tuned with the VO it runs at evaluation: yaw pinned to the walls"
