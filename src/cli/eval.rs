@@ -20,9 +20,9 @@ pub struct Args {
     /// `gps-free` (the shipped GPS-free agent: the oracle fine-tuned with the VO's goal and the
     /// AIM), `dropin` (GPS-free: the Table II runs' GPS+compass policy, the oracle until
     /// 2026-12-24, with the VO's dead-reckoned goal, not fine-tuned: the paper's drop-in agent),
-    /// `oracle` (BASELINE with the true pose: the shipped GPS+compass policy), `expert` (BASELINE with the true pose: the shortest-path
-    /// follower under the same actuation noise, the ceiling for any policy) or a policy
-    /// weights folder.
+    /// `oracle` (BASELINE with the true pose: the shipped GPS+compass policy), `expert`
+    /// (BASELINE with the true pose: the shortest-path follower under the same actuation noise,
+    /// the ceiling for any policy) or a policy weights folder.
     #[arg(long, default_value = "gps-free")]
     agent: String,
     /// Where a policy's goal input comes from: `vo` (GPS-free dead reckoning by `--vo`) or
@@ -102,7 +102,8 @@ pub const ORACLE_WEIGHTS: &str = "assets/policy/oracle-cpu-collision";
 /// The GPS+compass policy of `--agent dropin` (the paper's drop-in agent: that policy on the
 /// VO's goal, not fine-tuned): the oracle until 2026-12-24, which every Table II run (the
 /// drop-in rows and the fine-tuning runs) started from. The shipped GPS-free agent starts from
-/// the shipped oracle instead: its drop-in is `--agent assets/policy/oracle-cpu-collision --goal vo`.
+/// the shipped oracle instead: its drop-in is
+/// `--agent assets/policy/oracle-cpu-collision --goal vo`.
 pub const DROPIN_WEIGHTS: &str = "assets/policy/oracle-cpu";
 /// The shipped GPS-free agent's weights folder (the oracle fine-tuned with the VO and the AIM).
 pub const GPS_FREE_WEIGHTS: &str = "assets/policy/gps-free-cpu";

@@ -34,8 +34,8 @@ pub fn load_into(vm: &VarMap, weights: &Path, what: &str, dev: &Device) -> Resul
 }
 
 /// As [`load_into`], for weights of a smaller network: parameters under one of `new_prefixes`
-/// that the file lacks keep their initialisation, and a matrix whose file version has fewer columns gets
-/// those as its leading columns and zeros after them (a layer that now reads more inputs, e.g.
+/// that the file lacks keep their initialisation, and a matrix whose file version has fewer
+/// columns gets those as its leading columns and zeros after them (a layer that now reads more inputs, e.g.
 /// the policy's LSTM once it reads the AIM's F_a: zero weights on the new inputs leave the
 /// loaded network's function unchanged). Returns the names initialised or widened.
 pub fn load_into_widening(

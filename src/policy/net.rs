@@ -34,8 +34,9 @@ pub struct PolicyConfig {
     pub layers: usize,
     /// Whether the policy reads the collision bit of its previous step: a learned vector
     /// (`action_features` wide, zero at initialisation) added to the previous-action
-    /// embedding where that step collided. The brief's agent sees that bit; zero at
-    /// initialisation, weights trained without it load unchanged in function.
+    /// embedding where that step collided. The agent is given that bit (beside RGB-D and its
+    /// previous action); zero at initialisation, weights trained without it load unchanged in
+    /// function.
     #[serde(default, skip_serializing_if = "std::ops::Not::not")]
     pub collision_input: bool,
     /// The action integration model whose F_a the LSTM reads (`aim_features` wide).
