@@ -334,14 +334,7 @@ pub(crate) mod tests {
             state = out.state;
         }
         let stepped = Tensor::cat(&feats, 0).unwrap();
-        let diff = (whole.features - stepped)
-            .unwrap()
-            .abs()
-            .unwrap()
-            .max_all()
-            .unwrap()
-            .to_scalar::<f32>()
-            .unwrap();
+        let diff = crate::ops::max_abs_diff(&whole.features, &stepped);
         assert!(diff < 1e-5, "{diff}");
     }
 

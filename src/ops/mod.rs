@@ -414,3 +414,15 @@ pub fn lstm_sequence_masked(
         lstm_sequence_plain_masked(&xproj, (h0, c0), w_hh, keep)
     }
 }
+
+/// The largest absolute difference between two tensors of one shape (tests compare results
+/// with it).
+#[cfg(test)]
+pub(crate) fn max_abs_diff(a: &candle_core::Tensor, b: &candle_core::Tensor) -> f32 {
+    (a - b)
+        .and_then(|d| d.abs())
+        .and_then(|d| d.max_all())
+        .and_then(|d| d.to_dtype(candle_core::DType::F32))
+        .and_then(|d| d.to_scalar::<f32>())
+        .expect("two tensors of one shape")
+}

@@ -138,14 +138,7 @@ mod tests {
         for (name, v) in a.iter() {
             let w = &b[name];
             assert_eq!(w.dtype(), DType::F32, "{name}");
-            let err = (v.as_tensor() - w.as_tensor())
-                .unwrap()
-                .abs()
-                .unwrap()
-                .max_all()
-                .unwrap()
-                .to_scalar::<f32>()
-                .unwrap();
+            let err = crate::ops::max_abs_diff(v.as_tensor(), w.as_tensor());
             let scale = v.as_tensor().abs().unwrap().max_all().unwrap();
             let scale = scale.to_scalar::<f32>().unwrap();
             assert!(err <= scale * 1e-3, "{name}: f16 round trip off by {err}");
