@@ -186,6 +186,7 @@ impl Agent for PolicyAgent {
         let mut depth = vec![0f32; n * px];
         let mut goal = vec![0f32; n * 3];
         let mut prev = vec![0u32; n];
+        let props: Vec<_> = obs.iter().map(|o| o.proprio).collect();
         let polar: Vec<[f32; 2]> = match &mut self.source {
             GoalSource::GpsCompass => {
                 let envs = envs.context("the GPS+compass oracle needs the true pose")?;
@@ -202,8 +203,7 @@ impl Agent for PolicyAgent {
                         Ok((f.rgb, f.depth_m))
                     })
                     .collect::<Result<_>>()?;
-                let proprio: Vec<_> = obs.iter().map(|o| o.proprio).collect();
-                vo.goals(&frames, &proprio, active)?
+                vo.goals(&frames, &props, active)?
             }
         };
         for (i, o) in obs.iter().enumerate() {
@@ -220,7 +220,6 @@ impl Agent for PolicyAgent {
             (cam.height, cam.width),
             &self.dev,
         )?;
-        let props: Vec<_> = obs.iter().map(|o| o.proprio).collect();
         let extra = ExtraTensors::new(&ExtraRows::of(&self.net, &props), n, &self.dev)?;
         let mut input = x.input();
         extra.fill(&mut input);
