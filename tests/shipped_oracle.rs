@@ -23,6 +23,14 @@ fn shipped(name: &str) -> serde_json::Value {
     serde_json::from_str(&std::fs::read_to_string(dir.join("policy.json")).unwrap()).unwrap()
 }
 
+/// `uvonav --quiet eval ARGS --out OUT`'s stdout.
+fn eval(args: &[&str], out: &Path) -> String {
+    let mut all = vec!["--quiet", "eval"];
+    all.extend_from_slice(args);
+    all.extend(["--out", out.to_str().unwrap()]);
+    uvonav_ok(&all)
+}
+
 #[test]
 fn the_shipped_oracle_loads_and_evaluates() {
     let meta = shipped("oracle-cpu-collision");
@@ -36,33 +44,23 @@ fn the_shipped_oracle_loads_and_evaluates() {
     );
     assert_eq!(shipped("oracle-cpu")["goal_sensor"], "gps-compass");
     let tmp = tempfile::tempdir().unwrap();
-    let o = tmp.path().join("o");
-    let stdout = uvonav_ok(&[
-        "--quiet",
-        "eval",
-        "--agent",
-        "oracle",
-        "--limit",
-        "2",
-        "--deterministic",
-        "--out",
-        o.to_str().unwrap(),
-    ]);
+    let stdout = eval(
+        &["--agent", "oracle", "--limit", "2", "--deterministic"],
+        &tmp.path().join("o"),
+    );
     assert!(stdout.starts_with("eval val oracle: SR "), "{stdout}");
-    let d = tmp.path().join("d");
-    let stdout = uvonav_ok(&[
-        "--quiet",
-        "eval",
-        "--agent",
-        "dropin",
-        "--vo-refine",
-        "0",
-        "--limit",
-        "1",
-        "--deterministic",
-        "--out",
-        d.to_str().unwrap(),
-    ]);
+    let stdout = eval(
+        &[
+            "--agent",
+            "dropin",
+            "--vo-refine",
+            "0",
+            "--limit",
+            "1",
+            "--deterministic",
+        ],
+        &tmp.path().join("d"),
+    );
     assert!(stdout.starts_with("eval val dropin: SR "), "{stdout}");
 }
 
@@ -80,16 +78,6 @@ fn the_shipped_gps_free_agent_is_the_default_and_reads_the_vo() {
         "fine-tuned with the VO it runs at evaluation: yaw pinned to the walls"
     );
     let tmp = tempfile::tempdir().unwrap();
-    let g = tmp.path().join("g");
-    let stdout = uvonav_ok(&[
-        "--quiet",
-        "eval",
-        "--limit",
-        "2",
-        "--vo-refine",
-        "0",
-        "--out",
-        g.to_str().unwrap(),
-    ]);
+    let stdout = eval(&["--limit", "2", "--vo-refine", "0"], &tmp.path().join("g"));
     assert!(stdout.starts_with("eval val gps-free: SR "), "{stdout}");
 }

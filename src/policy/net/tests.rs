@@ -45,6 +45,18 @@ fn inputs(t: usize, b: usize, resets: Vec<f32>) -> (Tensor, Tensor, Tensor, Tens
     (depth, goal, prev, resets)
 }
 
+/// The input of depth, goal, previous action and resets alone (no collision bit, no AIM).
+fn plain<'a>(d: &'a Tensor, g: &'a Tensor, p: &'a Tensor, r: &'a Tensor) -> PolicyInput<'a> {
+    PolicyInput {
+        depth: d,
+        goal: g,
+        prev_action: p,
+        resets: r,
+        collided: None,
+        aim: None,
+    }
+}
+
 fn close(a: &Tensor, b: &Tensor) -> f32 {
     crate::ops::max_abs_diff(a, b)
 }
@@ -53,14 +65,7 @@ fn close(a: &Tensor, b: &Tensor) -> f32 {
 fn outputs_have_the_rollout_shapes() {
     let (net, cfg) = tiny();
     let (d, g, p, r) = inputs(3, 2, vec![0.0; 6]);
-    let x = PolicyInput {
-        depth: &d,
-        goal: &g,
-        prev_action: &p,
-        resets: &r,
-        collided: None,
-        aim: None,
-    };
+    let x = plain(&d, &g, &p, &r);
     let s = RecurrentState::zeros(&cfg, 2, &Device::Cpu).unwrap();
     let o = net.forward(&x, &s).unwrap();
     assert_eq!(o.logits.dims(), &[3, 2, ACTIONS]);
@@ -79,28 +84,14 @@ fn the_unrolled_lstm_equals_stepping_it_one_step_at_a_time() {
         let (d, g, p, r) = inputs(t, b, resets.clone());
         let mut s0 = RecurrentState::zeros(&cfg, b, &Device::Cpu).unwrap();
         s0.h = s0.h.iter().map(|h| (h + 0.3).unwrap()).collect();
-        let x = PolicyInput {
-            depth: &d,
-            goal: &g,
-            prev_action: &p,
-            resets: &r,
-            collided: None,
-            aim: None,
-        };
+        let x = plain(&d, &g, &p, &r);
         let whole = net.forward(&x, &s0).unwrap();
         let mut s = s0.clone();
         for k in 0..t {
             let rows = |v: &Tensor| v.narrow(0, k * b, b).unwrap();
             let (dk, gk, pk) = (rows(&d), rows(&g), rows(&p));
             let rk = r.narrow(0, k, 1).unwrap();
-            let xk = PolicyInput {
-                depth: &dk,
-                goal: &gk,
-                prev_action: &pk,
-                resets: &rk,
-                collided: None,
-                aim: None,
-            };
+            let xk = plain(&dk, &gk, &pk, &rk);
             let o = net.forward(&xk, &s).unwrap();
             assert!(close(&o.logits.get(0).unwrap(), &whole.logits.get(k).unwrap()) < 1e-5);
             assert!(close(&o.values.get(0).unwrap(), &whole.values.get(k).unwrap()) < 1e-5);
@@ -118,14 +109,7 @@ fn the_unrolled_lstm_equals_stepping_it_one_step_at_a_time() {
         Tensor::from_vec(vec![0f32, 0., 0., 0., 0., 1., 0., 0.], (t, b), &Device::Cpu).unwrap();
     let s = RecurrentState::zeros(&cfg, b, &Device::Cpu).unwrap();
     let run = |r: &Tensor| {
-        let x = PolicyInput {
-            depth: &d,
-            goal: &g,
-            prev_action: &p,
-            resets: r,
-            collided: None,
-            aim: None,
-        };
+        let x = plain(&d, &g, &p, r);
         net.forward(&x, &s).unwrap().logits
     };
     let (a, c) = (run(&r0), run(&r1));
