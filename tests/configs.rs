@@ -149,6 +149,15 @@ fn policy_configs_check_the_success_radius_and_sync_frac() {
     );
     let e = refused("seed = 8", "seed = 8\nsync_frac = 0.0");
     assert!(e.contains("train.sync_frac must be in (0, 1]"), "{e}");
+    // The collision vector's learning-rate factor: only for a network that has the vector.
+    assert_eq!(tight.train.collision_lr_scale, 1.0);
+    let e = refused("seed = 8", "seed = 8\ncollision_lr_scale = 10.0");
+    assert!(e.contains("the network has no collision input"), "{e}");
+    let e = refused("seed = 8", "seed = 8\ncollision_lr_scale = -1.0");
+    assert!(
+        e.contains("train.collision_lr_scale must be a positive number"),
+        "{e}"
+    );
     // Training noise is written as `eval --noise` takes it.
     assert_eq!(tight.env.noise, None);
     let e = refused(

@@ -153,10 +153,25 @@ pub struct TrainSection {
     /// worker collects its whole rollout. One worker alone never cuts.
     #[serde(default = "default_sync_frac")]
     pub sync_frac: f64,
+    /// The factor on the learning rate of the collision vector (`net.collision_input`), a
+    /// parameter group as in PyTorch. Adam moves each element by at most about the learning
+    /// rate per step, so a vector that starts at zero grows slowly beside embeddings trained
+    /// for millions of frames (run 5: norm 0.36 after 327k frames against about 6); a larger
+    /// factor lets it reach their scale sooner. 1 leaves it as every other parameter.
+    #[serde(default = "one", skip_serializing_if = "is_one")]
+    pub collision_lr_scale: f64,
 }
 
 fn default_sync_frac() -> f64 {
     0.6
+}
+
+fn one() -> f64 {
+    1.0
+}
+
+fn is_one(x: &f64) -> bool {
+    *x == 1.0
 }
 
 #[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
@@ -190,6 +205,16 @@ impl TrainPolicyConfig {
     pub fn validate(&self) -> Result<()> {
         anyhow::ensure!(!self.phase.is_empty(), "no [[phase]]");
         anyhow::ensure!(self.train.envs >= 1, "train.envs must be at least 1");
+        anyhow::ensure!(
+            self.train.collision_lr_scale > 0.0 && self.train.collision_lr_scale.is_finite(),
+            "train.collision_lr_scale must be a positive number, not {}",
+            self.train.collision_lr_scale
+        );
+        anyhow::ensure!(
+            self.train.collision_lr_scale == 1.0 || self.net.collision_input,
+            "train.collision_lr_scale is {} but the network has no collision input (net.collision_input = false)",
+            self.train.collision_lr_scale
+        );
         anyhow::ensure!(
             self.train.rollout_steps >= 1,
             "train.rollout_steps must be at least 1"

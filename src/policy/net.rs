@@ -172,6 +172,9 @@ struct LstmLayer {
     bias: Tensor,
 }
 
+/// The name of the collision vector (`net.collision_input`) in the network's weights.
+pub const COLLISION_VECTOR: &str = "prev_collision";
+
 pub struct PolicyNet {
     pub cfg: PolicyConfig,
     encoder: ResNet18Gn,
@@ -215,7 +218,7 @@ impl PolicyNet {
         let collision = if cfg.collision_input {
             Some(vb.get_with_hints(
                 cfg.action_features,
-                "prev_collision",
+                COLLISION_VECTOR,
                 candle_nn::Init::Const(0.0),
             )?)
         } else {

@@ -338,6 +338,17 @@ struct Model {
     opt: Optimizer,
 }
 
+/// Adam over every parameter of `vm` with the run's epsilon and parameter groups.
+fn optimizer(cfg: &TrainPolicyConfig, vm: &VarMap) -> Result<Optimizer> {
+    let mut opt = Optimizer::new(OptimizerKind::Adam, named_vars(vm))?;
+    opt.eps = cfg.train.adam_eps;
+    opt.scale_lr(
+        |name| name.starts_with(crate::policy::net::COLLISION_VECTOR),
+        cfg.train.collision_lr_scale,
+    );
+    Ok(opt)
+}
+
 impl Model {
     /// The network of `cfg`: resumed from the run folder's checkpoint (`resumed`), else from
     /// `train.init`'s weights, else from its seeded initialisation; with the run's progress.
@@ -354,8 +365,7 @@ impl Model {
             dev.clone(),
         );
         let net = PolicyNet::new(vb, &cfg.net)?;
-        let mut opt = Optimizer::new(OptimizerKind::Adam, named_vars(&vm))?;
-        opt.eps = cfg.train.adam_eps;
+        let mut opt = optimizer(cfg, &vm)?;
         let mut vm = vm;
         let state = match resumed {
             Some(s) => {
@@ -381,7 +391,7 @@ impl Model {
                         fresh.push("aim.");
                     }
                     if cfg.net.collision_input {
-                        fresh.push("prev_collision");
+                        fresh.push(crate::policy::net::COLLISION_VECTOR);
                     }
                     if !fresh.is_empty() {
                         let new = crate::nn::io::load_into_widening(
@@ -547,5 +557,32 @@ impl Log {
         self.progress.update(state.frames as usize);
         self.rows.push(row);
         Ok(())
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    /// `train.collision_lr_scale` reaches the optimiser for the collision vector alone.
+    #[test]
+    fn the_collision_vector_gets_its_own_learning_rate_factor() {
+        let root = std::path::Path::new(env!("CARGO_MANIFEST_DIR"));
+        let path = root.join("configs/policy/oracle-cpu-collision.toml");
+        let mut cfg = TrainPolicyConfig::load(&path).unwrap();
+        cfg.train.collision_lr_scale = 10.0;
+        let vm = VarMap::new();
+        let vb = VarBuilder::from_varmap(&vm, DType::F32, &Device::Cpu);
+        PolicyNet::new(vb, &cfg.net).unwrap();
+        let opt = optimizer(&cfg, &vm).unwrap();
+        let name = crate::policy::net::COLLISION_VECTOR;
+        assert_eq!(opt.lr_scale(name), Some(10.0));
+        assert_eq!(opt.lr_scale("prev_action.weight"), Some(1.0));
+        let scaled = named_vars(&vm)
+            .iter()
+            .filter(|(n, _)| opt.lr_scale(n) != Some(1.0))
+            .count();
+        assert_eq!(scaled, 1);
+        assert_eq!(opt.eps, cfg.train.adam_eps);
     }
 }

@@ -67,6 +67,12 @@ impl Optimizer {
         }
     }
 
+    /// The factor on the learning rate of the parameter `name` (None: not one of these).
+    pub fn lr_scale(&self, name: &str) -> Option<f64> {
+        let i = self.params.iter().position(|(n, _)| n == name)?;
+        Some(self.lr_scale[i])
+    }
+
     /// Scales the gradients of this optimiser's parameters so that their global L2 norm is at
     /// most `max_norm` (torch.nn.utils.clip_grad_norm_) and returns the norm before the clip.
     pub fn clip_grad_norm(
