@@ -1,6 +1,7 @@
-//! The shipped GPS+compass oracle (`assets/policy/oracle-cpu-collision/`) loads, is labelled as
-//! the baseline it is, reads the collision bit, stays compact, and runs as `uvonav eval --agent
-//! oracle`; the oracle before it (`assets/policy/oracle-cpu/`, the start of the Table II runs)
+//! The shipped GPS+compass oracle (`assets/policy/oracle-cpu-tight/`, run 7) and its run 5
+//! (`assets/policy/oracle-cpu-collision/`, the start of the shipped GPS-free agent) load, are
+//! labelled as the baseline they are, read the collision bit and stay compact; run 7 runs as
+//! `uvonav eval --agent oracle`; the oracle before them (`assets/policy/oracle-cpu/`, the start of the Table II runs)
 //! stays compact and runs as `--agent dropin`; the shipped GPS-free
 //! agent (`assets/policy/gps-free-cpu/`) reads the VO's goal, holds an AIM and is `uvonav eval`'s
 //! default.
@@ -33,15 +34,18 @@ fn eval(args: &[&str], out: &Path) -> String {
 
 #[test]
 fn the_shipped_oracle_loads_and_evaluates() {
-    let meta = shipped("oracle-cpu-collision");
-    assert_eq!(
-        meta["goal_sensor"], "gps-compass",
-        "the oracle reads GPS+compass"
-    );
-    assert_eq!(
-        meta["net"]["collision_input"], true,
-        "and its collision bit"
-    );
+    // The shipped oracle (run 7) and run 5, the start of the shipped GPS-free agent.
+    for name in ["oracle-cpu-tight", "oracle-cpu-collision"] {
+        let meta = shipped(name);
+        assert_eq!(
+            meta["goal_sensor"], "gps-compass",
+            "{name}: the oracle reads GPS+compass"
+        );
+        assert_eq!(
+            meta["net"]["collision_input"], true,
+            "{name}: and its collision bit"
+        );
+    }
     assert_eq!(shipped("oracle-cpu")["goal_sensor"], "gps-compass");
     let tmp = tempfile::tempdir().unwrap();
     let stdout = eval(
@@ -49,6 +53,20 @@ fn the_shipped_oracle_loads_and_evaluates() {
         &tmp.path().join("o"),
     );
     assert!(stdout.starts_with("eval val oracle: SR "), "{stdout}");
+    // `--agent oracle` is run 7's folder: the same episodes, step for step.
+    let folder = Path::new(env!("CARGO_MANIFEST_DIR")).join("assets/policy/oracle-cpu-tight");
+    eval(
+        &[
+            "--agent",
+            folder.to_str().unwrap(),
+            "--limit",
+            "2",
+            "--deterministic",
+        ],
+        &tmp.path().join("f"),
+    );
+    let csv = |d: &str| std::fs::read_to_string(tmp.path().join(d).join("episodes.csv")).unwrap();
+    assert_eq!(csv("o"), csv("f"));
     let stdout = eval(
         &[
             "--agent",

@@ -97,12 +97,13 @@ pub struct Args {
     out: Option<PathBuf>,
 }
 
-/// The shipped GPS+compass oracle's weights folder (`--agent oracle`).
-pub const ORACLE_WEIGHTS: &str = "assets/policy/oracle-cpu-collision";
+/// The shipped GPS+compass oracle's weights folder (`--agent oracle`): run 7, trained last with
+/// success only within 0.2 m.
+pub const ORACLE_WEIGHTS: &str = "assets/policy/oracle-cpu-tight";
 /// The GPS+compass policy of `--agent dropin` (the paper's drop-in agent: that policy on the
 /// VO's goal, not fine-tuned): the oracle until 2026-12-24, which every Table II run (the
 /// drop-in rows and the fine-tuning runs) started from. The shipped GPS-free agent starts from
-/// the shipped oracle instead: its drop-in is
+/// the oracle's run 5 (`assets/policy/oracle-cpu-collision`) instead: its drop-in is
 /// `--agent assets/policy/oracle-cpu-collision --goal vo`.
 pub const DROPIN_WEIGHTS: &str = "assets/policy/oracle-cpu";
 /// The shipped GPS-free agent's weights folder (the oracle fine-tuned with the VO and the AIM).
