@@ -140,9 +140,9 @@ fn the_collision_input_starts_neutral_and_then_reads_the_bit() {
     };
     let (vm, net) = seeded(&new_cfg, 9);
     let fresh =
-        crate::nn::io::load_into_widening(&vm, &file, "test", &["prev_collision"], &Device::Cpu)
+        crate::nn::io::load_into_widening(&vm, &file, "test", &[COLLISION_VECTOR], &Device::Cpu)
             .unwrap();
-    assert_eq!(fresh, vec!["prev_collision".to_string()]);
+    assert_eq!(fresh, vec![COLLISION_VECTOR.to_string()]);
     let (t, b) = (3, 2);
     let (d, g, p, r) = inputs(t, b, vec![1.0, 1.0, 0.0, 0.0, 0.0, 0.0]);
     // Environment 0 collides at step 1 only; environment 1 never.
@@ -160,7 +160,7 @@ fn the_collision_input_starts_neutral_and_then_reads_the_bit() {
     let loaded = net.forward(&x(Some(&coll)), &s).unwrap().logits;
     assert!(close(&before, &loaded) < 1e-6, "neutral at first");
     assert!(net.forward(&x(None), &s).is_err(), "collided is required");
-    vm.data().lock().unwrap()["prev_collision"]
+    vm.data().lock().unwrap()[COLLISION_VECTOR]
         .set(&Tensor::ones(cfg.action_features, DType::F32, &Device::Cpu).unwrap())
         .unwrap();
     let after = net.forward(&x(Some(&coll)), &s).unwrap().logits;
