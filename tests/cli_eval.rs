@@ -60,6 +60,10 @@ fn the_expert_reaches_the_goal_and_results_do_not_depend_on_the_batch() {
     }
     let report: serde_json::Value = serde_json::from_str(&read(&a.join("report.json"))).unwrap();
     assert_eq!(report["summary"]["episodes"], 6);
+    assert!(
+        report["settings"].get("weights").is_none(),
+        "the expert has no weights: {report}"
+    );
     assert!(read(&a.join("row.md")).starts_with("| expert | val | none | "));
     for id in ["0", "1"] {
         let p = a.join("pictures").join(format!("episode-{id}.png"));

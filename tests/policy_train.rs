@@ -282,6 +282,13 @@ freeze_visual = true
     let report = std::fs::read_to_string(o.join("report.json")).unwrap();
     let vo_path = format!("{}", vo.join("model.safetensors").display());
     assert!(report.contains(&vo_path.replace('\\', "\\\\")), "{report}");
+    // ... and the report names the weights folder it evaluated.
+    let json: serde_json::Value = serde_json::from_str(&report).unwrap();
+    assert_eq!(
+        json["settings"]["weights"].as_str(),
+        Some(ft_run.display().to_string().as_str()),
+        "{report}"
+    );
 }
 
 /// `mpirun -np N uvonav train-policy --config CFG --out RUN` (as root, oversubscribed: CI and

@@ -67,6 +67,15 @@ fn the_shipped_oracle_loads_and_evaluates() {
     );
     let csv = |d: &str| std::fs::read_to_string(tmp.path().join(d).join("episodes.csv")).unwrap();
     assert_eq!(csv("o"), csv("f"));
+    let report: serde_json::Value = serde_json::from_str(
+        &std::fs::read_to_string(tmp.path().join("o").join("report.json")).unwrap(),
+    )
+    .unwrap();
+    let weights = report["settings"]["weights"].as_str().unwrap_or_default();
+    assert!(
+        weights.ends_with("assets/policy/oracle-cpu-tight"),
+        "the report names the folder: {report}"
+    );
     let stdout = eval(
         &[
             "--agent",

@@ -120,15 +120,28 @@ pub enum GoalArg {
     GpsCompass,
 }
 
-/// The agent `a` names, and (for a VO goal) a description of the VO that settings record.
-fn make_agent(a: &Args) -> Result<(Box<dyn Agent>, Option<String>)> {
+/// The agent `a` names, with what the evaluation's settings record of it.
+struct MadeAgent {
+    agent: Box<dyn Agent>,
+    /// For a VO goal, the VO it dead-reckons with (weights and refinement).
+    vo: Option<String>,
+    /// The policy's weights folder (none for the expert).
+    weights: Option<String>,
+}
+
+/// The agent `a` names.
+fn make_agent(a: &Args) -> Result<MadeAgent> {
     let (dir, default_goal) = match a.agent.as_str() {
         "expert" => {
             anyhow::ensure!(
                 a.goal.is_none(),
                 "--goal applies to a policy, not the expert"
             );
-            return Ok((Box::new(ExpertAgent::default()), None));
+            return Ok(MadeAgent {
+                agent: Box::new(ExpertAgent::default()),
+                vo: None,
+                weights: None,
+            });
         }
         "oracle" => (
             crate::paths::existing(std::path::Path::new(ORACLE_WEIGHTS), "oracle weights")?,
@@ -173,17 +186,23 @@ fn make_agent(a: &Args) -> Result<(Box<dyn Agent>, Option<String>)> {
         "gps-compass"
     };
     let policy = PolicyAgent::load(&dir, base_name, a.deterministic)?;
+    let weights = Some(dir.display().to_string());
     let trained_on_vo = default_goal == GoalArg::Vo && a.agent != "dropin";
     match a.goal.unwrap_or(default_goal) {
-        GoalArg::GpsCompass if default_goal == GoalArg::GpsCompass => Ok((Box::new(policy), None)),
+        GoalArg::GpsCompass if default_goal == GoalArg::GpsCompass => Ok(MadeAgent {
+            agent: Box::new(policy),
+            vo: None,
+            weights,
+        }),
         // BASELINE: a GPS-free policy handed the true pose's goal.
-        GoalArg::GpsCompass => Ok((
-            Box::new(policy.with_goal_source(GoalSource::GpsCompass, "policy+gps-compass")),
-            None,
-        )),
+        GoalArg::GpsCompass => Ok(MadeAgent {
+            agent: Box::new(policy.with_goal_source(GoalSource::GpsCompass, "policy+gps-compass")),
+            vo: None,
+            weights,
+        }),
         GoalArg::Vo => {
-            let weights = crate::paths::existing(&vo_weights, "VO weights")?;
-            let odometry = Odometry::load(&weights, a.vo_refine)?
+            let vo_file = crate::paths::existing(&vo_weights, "VO weights")?;
+            let odometry = Odometry::load(&vo_file, a.vo_refine)?
                 .with_heading(a.heading.config())
                 .with_standing(a.heading.standing(a.no_standing));
             let name = if a.agent == "dropin" {
@@ -195,21 +214,26 @@ fn make_agent(a: &Args) -> Result<(Box<dyn Agent>, Option<String>)> {
             };
             let vo = format!(
                 "{} + {} refinement iterations{}",
-                weights.display(),
+                vo_file.display(),
                 a.vo_refine,
                 a.heading.describe(a.no_standing)
             );
             let sensor = Box::new(VoGoalSensor::new(odometry));
-            Ok((
-                Box::new(policy.with_goal_source(GoalSource::Vo(sensor), name)),
-                Some(vo),
-            ))
+            Ok(MadeAgent {
+                agent: Box::new(policy.with_goal_source(GoalSource::Vo(sensor), name)),
+                vo: Some(vo),
+                weights,
+            })
         }
     }
 }
 
 pub fn run(a: Args) -> Result<()> {
-    let (mut agent, vo) = make_agent(&a)?;
+    let MadeAgent {
+        mut agent,
+        vo,
+        weights,
+    } = make_agent(&a)?;
     let sensors = Sensors::new(a.noise, a.denoise)?;
     let split = Split::from(a.split);
     let (set, source, label) = episode_set(
@@ -225,6 +249,7 @@ pub fn run(a: Args) -> Result<()> {
         source,
         episodes: set.episodes.len(),
         agent: agent.name(),
+        weights,
         vo,
         noise: a.noise,
         denoise: a.denoise,

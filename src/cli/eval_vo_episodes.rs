@@ -120,6 +120,7 @@ pub fn run(o: Options) -> Result<()> {
         + o.heading
             .describe(o.no_standing || o.estimator != EstimatorArg::Vo);
     let mut agent = DeadReckoning::new(estimator).with_heading(o.heading.config());
+    let mut weights = None;
     if o.driver != "expert" {
         let dir = match o.driver.as_str() {
             "oracle" => std::path::Path::new(super::eval::ORACLE_WEIGHTS),
@@ -128,6 +129,7 @@ pub fn run(o: Options) -> Result<()> {
         let dir = crate::paths::existing(dir, "--driver policy folder")?;
         let policy = crate::policy::agent::PolicyAgent::load(&dir, &o.driver, true)?;
         agent = agent.with_driver(Box::new(policy))?;
+        weights = Some(dir.display().to_string());
     }
     let out = o.out.join(format!("episodes-{label}"));
     // The dead-reckoned tracks live in memory, so a run starts afresh rather than resuming.
@@ -140,6 +142,7 @@ pub fn run(o: Options) -> Result<()> {
         source: source.clone(),
         episodes: set.episodes.len(),
         agent: format!("{} driving, dead reckoning by {what}", o.driver),
+        weights,
         vo: None,
         noise: o.noise,
         denoise: o.denoise,

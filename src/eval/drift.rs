@@ -360,6 +360,7 @@ mod tests {
             source: "test".into(),
             episodes: n,
             agent: "x".into(),
+            weights: None,
             vo: None,
             noise: Default::default(),
             denoise: None,

@@ -128,7 +128,13 @@ pub struct Summary {
     pub success: Stat,
     pub spl: Stat,
     pub soft_spl: Stat,
+    /// Over the episodes that end where the goal has a geodesic distance.
     pub final_distance_m: Stat,
+    /// Episodes that end off the navigation grid (the agent squeezed where no cell centre is
+    /// free, beyond the distance query's snap), so their final distance reads infinite; they
+    /// count as failures with SoftSPL 0 and are left out of the final distance's mean.
+    #[serde(default)]
+    pub off_grid: usize,
     pub steps: Stat,
     pub collisions: Stat,
 }
@@ -141,7 +147,12 @@ impl Summary {
             success: s(|e| e.success as u8 as f64),
             spl: s(|e| e.spl as f64),
             soft_spl: s(|e| e.soft_spl as f64),
-            final_distance_m: s(|e| e.final_distance_m as f64),
+            final_distance_m: Stat::of(
+                r.iter()
+                    .map(|e| e.final_distance_m as f64)
+                    .filter(|d| d.is_finite()),
+            ),
+            off_grid: r.iter().filter(|e| !e.final_distance_m.is_finite()).count(),
             steps: s(|e| e.steps as f64),
             collisions: s(|e| e.collisions as f64),
         }
@@ -160,8 +171,12 @@ impl Summary {
 
     /// The spreads, one line.
     pub fn spread_line(&self) -> String {
+        let off_grid = match self.off_grid {
+            0 => String::new(),
+            n => format!(" ({n} ended off the grid, no distance)"),
+        };
         format!(
-            "  per episode (mean +- std): SPL {:.3} +- {:.3}, SoftSPL {:.3} +- {:.3}, final distance {:.2} +- {:.2} m, steps {:.1} +- {:.1}, collisions {:.1} +- {:.1}",
+            "  per episode (mean +- std): SPL {:.3} +- {:.3}, SoftSPL {:.3} +- {:.3}, final distance {:.2} +- {:.2} m{off_grid}, steps {:.1} +- {:.1}, collisions {:.1} +- {:.1}",
             self.spl.mean,
             self.spl.std,
             self.soft_spl.mean,
@@ -230,5 +245,25 @@ mod tests {
             s.line("val", "expert"),
             "eval val expert: SR 75.0% SPL 0.600 SoftSPL 0.725 (4 episodes)"
         );
+        assert_eq!(s.off_grid, 0);
+        assert!(!s.spread_line().contains("off the grid"));
+    }
+
+    #[test]
+    fn an_episode_that_ends_off_the_grid_leaves_the_final_distance_finite() {
+        let mut off = ep(1, false, 0.0);
+        off.final_distance_m = f32::INFINITY;
+        off.soft_spl = 0.0;
+        let s = Summary::of(&[ep(0, true, 0.8), off, ep(2, false, 0.0)]);
+        assert_eq!(s.off_grid, 1);
+        // The mean of 0.1 (the success) and 2.0 (the other failure), the off-grid one left out.
+        assert!((s.final_distance_m.mean - 1.05).abs() < 1e-6, "{s:?}");
+        assert!(
+            s.spread_line()
+                .contains("final distance 1.05 +- 0.95 m (1 ended off the grid, no distance)"),
+            "{}",
+            s.spread_line()
+        );
+        assert!((s.success.mean - 1.0 / 3.0).abs() < 1e-12);
     }
 }

@@ -23,6 +23,9 @@ pub struct EvalSettings {
     pub source: String,
     pub episodes: usize,
     pub agent: String,
+    /// The policy's weights folder (`--agent oracle` names the shipped one), when it has one.
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub weights: Option<String>,
     /// The VO a GPS-free agent dead-reckons with (weights and refinement), when it has one.
     #[serde(default, skip_serializing_if = "Option::is_none")]
     pub vo: Option<String>,

@@ -305,6 +305,7 @@ mod tests {
             source: "test".into(),
             episodes: set.episodes.len(),
             agent: "dropin".into(),
+            weights: None,
             vo: Some("shipped, 1 iteration, walls".into()),
             noise: Default::default(),
             denoise: None,
