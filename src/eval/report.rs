@@ -130,9 +130,10 @@ pub struct Summary {
     pub soft_spl: Stat,
     /// Over the episodes that end where the goal has a geodesic distance.
     pub final_distance_m: Stat,
-    /// Episodes that end off the navigation grid (the agent squeezed where no cell centre is
-    /// free, beyond the distance query's snap), so their final distance reads infinite; they
-    /// count as failures with SoftSPL 0 and are left out of the final distance's mean.
+    /// Episodes that end off the navigation grid (no reached cell within the distance query's
+    /// snap: e.g. the agent squeezed into a gap the 5 cm grid does not resolve), so their final
+    /// distance reads infinite; they count as failures with SoftSPL 0 and are left out of the
+    /// final distance's mean.
     #[serde(default)]
     pub off_grid: usize,
     pub steps: Stat,
