@@ -1,5 +1,5 @@
-//! The shipped GPS+compass oracle (`assets/policy/oracle-cpu-tight/`, run 7) and its run 5
-//! (`assets/policy/oracle-cpu-collision/`, the start of the shipped GPS-free agent) load, are
+//! The shipped GPS+compass oracle (`assets/policy/oracle-cpu-tight/`, run 7, the start of the
+//! shipped GPS-free agent) and its run 5 (`assets/policy/oracle-cpu-collision/`) load, are
 //! labelled as the baseline they are, read the collision bit and stay compact; run 7 runs as
 //! `uvonav eval --agent oracle`; the oracle before them (`assets/policy/oracle-cpu/`, the start of the Table II runs)
 //! stays compact and runs as `--agent dropin`; the shipped GPS-free
@@ -34,7 +34,7 @@ fn eval(args: &[&str], out: &Path) -> String {
 
 #[test]
 fn the_shipped_oracle_loads_and_evaluates() {
-    // The shipped oracle (run 7) and run 5, the start of the shipped GPS-free agent.
+    // The shipped oracle (run 7, the start of the shipped GPS-free agent) and its run 5.
     for name in ["oracle-cpu-tight", "oracle-cpu-collision"] {
         let meta = shipped(name);
         assert_eq!(
