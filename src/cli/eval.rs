@@ -355,7 +355,7 @@ pub(super) fn episode_set(
         // Only the scenes the limit reaches are built.
         let scenes = limit.map(|n| n.div_ceil(per_scene.max(1)));
         let eps = crate::eval::episodes::split_episodes(split, per_scene, episode_seed, scenes)?;
-        let set = EpisodeSet::new(eps, false, split.name())?;
+        let set = EpisodeSet::sampled(eps, false, split.name())?;
         (
             set,
             format!(

@@ -2,7 +2,7 @@
 //! `uvonav gen-episodes` writes), any habitat PointNav-v1 file, or a user's mesh; and the scenes
 //! they need, built once each.
 
-use anyhow::{Context, Result};
+use anyhow::{bail, Context, Result};
 use rayon::prelude::*;
 use sim::env::SceneAssets;
 use sim::rng::Rng;
@@ -88,6 +88,27 @@ impl EpisodeSet {
     /// Builds every scene the episodes name (in parallel) and checks each episode against its
     /// scene, naming the file and episode that does not fit.
     pub fn new(episodes: Vec<Episode>, z_up: bool, origin: &str) -> Result<Self> {
+        let set = Self::sampled(episodes, z_up, origin)?;
+        // One geodesic field per episode (~10 ms each: minutes for a whole train split), so in
+        // parallel; the first episode in file order that does not fit is the one reported.
+        let checks: Vec<Result<(), String>> = set
+            .episodes
+            .par_iter()
+            .map(|e| check_episode(&set.scenes[&e.scene_id].grid, e))
+            .collect();
+        if let Some((e, Err(m))) = set.episodes.iter().zip(checks).find(|(_, c)| c.is_err()) {
+            bail!(
+                "{origin}: episode '{}' does not fit scene '{}': {m}",
+                e.episode_id,
+                e.scene_id
+            );
+        }
+        Ok(set)
+    }
+
+    /// As [`EpisodeSet::new`] without the check of each episode, for episodes this process has
+    /// just sampled (`split_episodes`), whose sampler applied the same rules.
+    pub fn sampled(episodes: Vec<Episode>, z_up: bool, origin: &str) -> Result<Self> {
         let mut ids: Vec<&str> = episodes.iter().map(|e| e.scene_id.as_str()).collect();
         ids.sort_unstable();
         ids.dedup();
@@ -101,15 +122,6 @@ impl EpisodeSet {
             })
             .collect::<Result<_>>()?;
         let scenes: HashMap<_, _> = built.into_iter().collect();
-        for e in &episodes {
-            check_episode(&scenes[&e.scene_id].grid, e).map_err(|m| {
-                anyhow::anyhow!(
-                    "{origin}: episode '{}' does not fit scene '{}': {m}",
-                    e.episode_id,
-                    e.scene_id
-                )
-            })?;
-        }
         Ok(Self { episodes, scenes })
     }
 
@@ -131,5 +143,37 @@ impl EpisodeSet {
         let mut scenes = HashMap::new();
         scenes.insert(assets.scene.name.clone(), Arc::new(assets));
         Ok(Self { episodes, scenes })
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    /// The check of a read-back file runs in parallel, and still names the first episode (in
+    /// file order) that does not fit; episodes just sampled pass it.
+    #[test]
+    fn a_bad_episode_is_named_first_in_file_order() {
+        let eps = split_episodes(Split::Val, 6, 3, Some(1)).unwrap();
+        assert!(EpisodeSet::new(eps.clone(), false, "test").is_ok());
+        let mut bad = eps;
+        for i in [2, 4] {
+            // Far outside the apartment: on no navigable cell.
+            bad[i].start_position = [500.0, bad[i].start_position[1], 500.0];
+        }
+        let msg = EpisodeSet::new(bad.clone(), false, "test")
+            .err()
+            .expect("episodes off the grid are refused")
+            .to_string();
+        assert!(msg.contains("episode '2'"), "{msg}");
+        assert!(msg.contains("not on a navigable cell"), "{msg}");
+        // Without the check (episodes this process sampled) the set is built as given.
+        assert_eq!(
+            EpisodeSet::sampled(bad, false, "test")
+                .unwrap()
+                .episodes
+                .len(),
+            6
+        );
     }
 }

@@ -272,8 +272,9 @@ fn run_episodes(cfg: &TrainPolicyConfig, folder: &Folder) -> Result<EpisodeSet> 
     };
     let t0 = Instant::now();
     let ep_path = folder.dir.join("episodes.json.gz");
-    let episodes = if ep_path.exists() {
-        read_episodes(&ep_path)?.episodes
+    let origin = format!("the {} split", cfg.env.split);
+    let set = if ep_path.exists() {
+        EpisodeSet::new(read_episodes(&ep_path)?.episodes, false, &origin)?
     } else {
         eprintln!(
             "train-policy: sampling {} episodes per scene in the {} split ...",
@@ -291,9 +292,8 @@ fn run_episodes(cfg: &TrainPolicyConfig, folder: &Folder) -> Result<EpisodeSet> 
                 episodes: episodes.clone(),
             },
         )?;
-        episodes
+        EpisodeSet::sampled(episodes, false, &origin)?
     };
-    let set = EpisodeSet::new(episodes, false, &format!("the {} split", cfg.env.split))?;
     eprintln!(
         "train-policy: {} episodes in {} scenes ready in {:.0} s",
         set.episodes.len(),
