@@ -303,20 +303,19 @@ impl PolicyNet {
 
     /// Runs T steps of B environments from `state`.
     pub fn forward(&self, x: &PolicyInput, state: &RecurrentState) -> Result<PolicyOutput> {
-        self.forward_with(x, state, false)
+        self.forward_with(x, state, Detach::default())
     }
 
-    /// As [`forward`](Self::forward); `freeze_visual` cuts the visual encoder out of the graph
-    /// (its parameters then get no gradient).
+    /// As [`forward`](Self::forward), with parts of the graph cut (see [`Detach`]).
     pub fn forward_with(
         &self,
         x: &PolicyInput,
         state: &RecurrentState,
-        freeze_visual: bool,
+        detach: Detach,
     ) -> Result<PolicyOutput> {
         let (t, b) = x.resets.dims2()?;
         let visual = self.visual_features(x.depth)?;
-        let visual = if freeze_visual {
+        let visual = if detach.visual {
             visual.detach()
         } else {
             visual
@@ -381,7 +380,12 @@ impl PolicyNet {
             seq = hs;
         }
         let logits = self.actor.forward(&seq)?;
-        let values = self.critic.forward(&seq)?.squeeze(D::Minus1)?;
+        let critic_in = if detach.critic_input {
+            seq.detach()
+        } else {
+            seq.clone()
+        };
+        let values = self.critic.forward(&critic_in)?.squeeze(D::Minus1)?;
         Ok(PolicyOutput {
             logits,
             values,
@@ -389,6 +393,16 @@ impl PolicyNet {
             aim,
         })
     }
+}
+
+/// Where [`PolicyNet::forward_with`] cuts the graph, so that parameters before the cut get no
+/// gradient from what is after it.
+#[derive(Clone, Copy, Debug, Default)]
+pub struct Detach {
+    /// The visual encoder's output (F_v): the encoder gets no gradient.
+    pub visual: bool,
+    /// The LSTM's output where the critic head reads it: the value loss trains the head alone.
+    pub critic_input: bool,
 }
 
 /// The previous-action ids of a batch (`None`: no action yet).

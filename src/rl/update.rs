@@ -12,7 +12,7 @@ use super::dist::{Comm, Single};
 use super::minibatch::recurrent_minibatches;
 use super::ppo_loss::{ppo_loss, PpoCoefficients, PpoTargets};
 use super::storage::RolloutStorage;
-use crate::policy::net::AimInputs;
+use crate::policy::net::{AimInputs, Detach};
 use crate::policy::{PolicyInput, PolicyNet};
 use crate::vo::optim::Optimizer;
 use anyhow::Result;
@@ -39,6 +39,12 @@ pub struct UpdateConfig {
     /// fine-tuning trains the recurrent part and the heads only.
     #[serde(default, skip_serializing_if = "std::ops::Not::not")]
     pub freeze_visual: bool,
+    /// The value loss trains the critic head alone: the recurrent trunk's output reaches it
+    /// detached. Without it, a critic warm-up (`ppo_weight = 0`) still moves the LSTM and the
+    /// goal and action embeddings the actor reads, so the actor's function changes although
+    /// no policy loss is applied.
+    #[serde(default, skip_serializing_if = "std::ops::Not::not")]
+    pub value_head_only: bool,
 }
 
 impl Default for UpdateConfig {
@@ -54,6 +60,7 @@ impl Default for UpdateConfig {
             ppo_weight: 1.0,
             imitation_weight: 0.0,
             freeze_visual: false,
+            value_head_only: false,
         }
     }
 }
@@ -170,7 +177,10 @@ pub fn update_dist(
                         .map(|(p, _, _)| AimInputs { start_place: p }),
                 },
                 &state,
-                cfg.freeze_visual,
+                Detach {
+                    visual: cfg.freeze_visual,
+                    critic_input: cfg.value_head_only,
+                },
             )?;
             let logits = out.logits.reshape((t_len * m, ()))?;
             let values = out.values.reshape(t_len * m)?;

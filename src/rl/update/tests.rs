@@ -451,3 +451,61 @@ fn a_cut_rollout_updates_as_its_first_steps() {
     )
     .is_err());
 }
+
+#[test]
+fn a_value_head_only_warm_up_leaves_the_actor_unchanged() {
+    let (vm, net) = tiny_net();
+    let (st, tg) = rollout(&net);
+    let mut opt = adam(&vm);
+    let snapshot = || -> std::collections::BTreeMap<String, Vec<f32>> {
+        vm.data()
+            .lock()
+            .unwrap()
+            .iter()
+            .map(|(k, v)| (k.clone(), v.flatten_all().unwrap().to_vec1().unwrap()))
+            .collect()
+    };
+    let before = snapshot();
+    // A critic warm-up: the value loss alone.
+    let cfg = UpdateConfig {
+        ppo_weight: 0.0,
+        value_head_only: true,
+        ..UpdateConfig::default()
+    };
+    let step = |opt: &mut _, cfg: &UpdateConfig| {
+        update(
+            &net,
+            opt,
+            1e-2,
+            cfg,
+            &st,
+            &tg,
+            &mut Rng::new(3),
+            &Device::Cpu,
+        )
+        .unwrap()
+    };
+    step(&mut opt, &cfg);
+    let after = snapshot();
+    for (k, v) in &before {
+        let same = v == &after[k];
+        if k.starts_with("critic.") {
+            assert!(!same, "{k}: the critic head did not learn");
+        } else {
+            assert!(same, "{k} changed under value_head_only");
+        }
+    }
+    // Without it the same warm-up moves the trunk the actor reads.
+    let cfg = UpdateConfig {
+        value_head_only: false,
+        ..cfg
+    };
+    step(&mut opt, &cfg);
+    let moved = snapshot();
+    assert!(
+        after
+            .iter()
+            .any(|(k, v)| k.starts_with("lstm.") && v != &moved[k]),
+        "the value loss reached no LSTM weight"
+    );
+}
