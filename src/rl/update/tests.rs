@@ -198,6 +198,16 @@ impl Comm for Threads {
     }
 }
 
+/// Every parameter by name, flattened.
+fn named_params(vm: &VarMap) -> std::collections::BTreeMap<String, Vec<f32>> {
+    vm.data()
+        .lock()
+        .unwrap()
+        .iter()
+        .map(|(k, v)| (k.clone(), v.flatten_all().unwrap().to_vec1().unwrap()))
+        .collect()
+}
+
 fn params(vm: &VarMap) -> Vec<f32> {
     let data = vm.data().lock().unwrap();
     let mut names: Vec<&String> = data.keys().collect();
@@ -293,14 +303,7 @@ fn a_frozen_visual_encoder_keeps_its_weights_while_the_rest_learns() {
     let (vm, net) = tiny_net();
     let (st, tg) = rollout(&net);
     let mut opt = adam(&vm);
-    let snapshot = || -> std::collections::BTreeMap<String, Vec<f32>> {
-        vm.data()
-            .lock()
-            .unwrap()
-            .iter()
-            .map(|(k, v)| (k.clone(), v.flatten_all().unwrap().to_vec1().unwrap()))
-            .collect()
-    };
+    let snapshot = || named_params(&vm);
     let before = snapshot();
     let cfg = UpdateConfig {
         freeze_visual: true,
@@ -457,14 +460,7 @@ fn a_value_head_only_warm_up_leaves_the_actor_unchanged() {
     let (vm, net) = tiny_net();
     let (st, tg) = rollout(&net);
     let mut opt = adam(&vm);
-    let snapshot = || -> std::collections::BTreeMap<String, Vec<f32>> {
-        vm.data()
-            .lock()
-            .unwrap()
-            .iter()
-            .map(|(k, v)| (k.clone(), v.flatten_all().unwrap().to_vec1().unwrap()))
-            .collect()
-    };
+    let snapshot = || named_params(&vm);
     let before = snapshot();
     // A critic warm-up: the value loss alone.
     let cfg = UpdateConfig {
