@@ -198,6 +198,14 @@ impl Comm for Threads {
     }
 }
 
+/// A tiny net, a rollout of it with its targets, and Adam over its parameters.
+fn net_rollout_adam() -> (VarMap, PolicyNet, RolloutStorage, Targets, Optimizer) {
+    let (vm, net) = tiny_net();
+    let (st, tg) = rollout(&net);
+    let opt = adam(&vm);
+    (vm, net, st, tg, opt)
+}
+
 /// Every parameter by name, flattened.
 fn named_params(vm: &VarMap) -> std::collections::BTreeMap<String, Vec<f32>> {
     vm.data()
@@ -300,9 +308,7 @@ fn data_parallel_updates_equal_one_update_over_the_union() {
 
 #[test]
 fn a_frozen_visual_encoder_keeps_its_weights_while_the_rest_learns() {
-    let (vm, net) = tiny_net();
-    let (st, tg) = rollout(&net);
-    let mut opt = adam(&vm);
+    let (vm, net, st, tg, mut opt) = net_rollout_adam();
     let snapshot = || named_params(&vm);
     let before = snapshot();
     let cfg = UpdateConfig {
@@ -457,9 +463,7 @@ fn a_cut_rollout_updates_as_its_first_steps() {
 
 #[test]
 fn a_value_head_only_warm_up_leaves_the_actor_unchanged() {
-    let (vm, net) = tiny_net();
-    let (st, tg) = rollout(&net);
-    let mut opt = adam(&vm);
+    let (vm, net, st, tg, mut opt) = net_rollout_adam();
     let snapshot = || named_params(&vm);
     let before = snapshot();
     // A critic warm-up: the value loss alone.
