@@ -29,6 +29,8 @@ pub(crate) trait Real:
     fn nan(self) -> bool;
     fn floor(self) -> Self;
     fn tanh(self) -> Self;
+    /// self * a + b, fused (one rounding; one instruction where the target has FMA).
+    fn mul_add(self, a: Self, b: Self) -> Self;
     /// 1 / (1 + e^-x).
     fn sigmoid(self) -> Self;
     /// Rounds toward zero; far-off values saturate (the warp's coordinates, outside the image
@@ -60,6 +62,10 @@ impl Real for f32 {
     #[inline(always)]
     fn tanh(self) -> f32 {
         f32::tanh(self)
+    }
+    #[inline(always)]
+    fn mul_add(self, a: f32, b: f32) -> f32 {
+        f32::mul_add(self, a, b)
     }
     #[inline(always)]
     fn sigmoid(self) -> f32 {
@@ -101,6 +107,10 @@ impl Real for f64 {
     #[inline(always)]
     fn tanh(self) -> f64 {
         f64::tanh(self)
+    }
+    #[inline(always)]
+    fn mul_add(self, a: f64, b: f64) -> f64 {
+        f64::mul_add(self, a, b)
     }
     #[inline(always)]
     fn sigmoid(self) -> f64 {

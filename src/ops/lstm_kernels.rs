@@ -4,6 +4,8 @@
 use super::eltwise::{min_blocks, Kernel, Real};
 use super::im2col::{matmul, threads};
 use super::lstm::{pre_at, unit_backward, unit_forward};
+use super::permute::reverse_axes;
+use super::skinny;
 use gemm::Parallelism;
 use rayon::prelude::*;
 
@@ -44,6 +46,20 @@ fn step_product<T: Real>(
     rhs: &[T],
     (rhs_rs, rhs_cs): (usize, usize),
 ) {
+    // A few rows (the batch of one step): without packing the weights.
+    let few = skinny::product(
+        (m, n, k),
+        dst,
+        dst_rs,
+        accumulate,
+        lhs,
+        lhs_rs,
+        rhs,
+        (rhs_rs, rhs_cs),
+    );
+    if few.is_some() {
+        return;
+    }
     const SPLIT_MACS: usize = 1 << 20;
     if threads() < 2 || m * n * k < SPLIT_MACS || n < 64 {
         matmul(
@@ -115,6 +131,18 @@ impl Kernel<3> for SequenceFwd {
         let (t, b, h) = self.0;
         let (row, step) = (SEQ_ROW * h, b * SEQ_ROW * h);
         let mut out = vec![T::ZERO; t * step];
+        // h_prev W_hh^T reads W_hh (4H x H) with each output column's weights contiguous, the
+        // layout a general product handles worst (it packs the whole matrix each step, gathering
+        // with a power-of-two stride). Over a sequence, W_hh^T (H x 4H) is laid out once instead
+        // and each step's product reads it row by row; a single step (a rollout's) takes the
+        // few-rows product on W_hh as it is (`skinny`).
+        let transposed;
+        let (w, w_strides) = if t > 1 {
+            transposed = reverse_axes(w, 4 * h, 1, h);
+            (&transposed[..], (4 * h, 1))
+        } else {
+            (w, (1, h))
+        };
         for k in 0..t {
             let (done, rest) = out.split_at_mut(k * step);
             let cur = &mut rest[..step];
@@ -147,7 +175,7 @@ impl Kernel<3> for SequenceFwd {
                 prev,
                 prev_rs,
                 w,
-                (1, h),
+                w_strides,
             );
             // Activations in place of the pre-activations, then c, h and tanh(c): the backward
             // needs no transcendental function.

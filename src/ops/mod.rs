@@ -27,6 +27,7 @@ mod pixel_error;
 mod pool;
 mod reproject;
 mod runtime;
+mod skinny;
 mod softmax;
 mod ssim;
 mod switch;
@@ -392,6 +393,25 @@ pub fn lstm_sequence(
     lstm_sequence_masked(xs, (h0, c0), w_ih, w_hh, bias, None)
 }
 
+/// `x W^T (+ b)` of a linear layer (W: out x in) on a batch x (rows x in): the few-rows product
+/// (`skinny`) where a rollout step's handful of rows meets a weight layout gemm packs badly,
+/// candle's matmul otherwise (and with the fast ops off).
+pub fn linear(x: &Tensor, w: &Tensor, b: Option<&Tensor>) -> Result<Tensor> {
+    let few = if fast_ops() {
+        skinny::linear(x, w)?
+    } else {
+        None
+    };
+    let y = match few {
+        Some(y) => y,
+        None => x.matmul(&w.t()?)?,
+    };
+    match b {
+        Some(b) => y.broadcast_add(b),
+        None => Ok(y),
+    }
+}
+
 /// [`lstm_sequence`] with the state reset to zero where `keep[k * B + r]` is false (row r before
 /// step k, e.g. where an episode starts inside a rollout).
 pub fn lstm_sequence_masked(
@@ -403,10 +423,7 @@ pub fn lstm_sequence_masked(
     keep: Option<&[bool]>,
 ) -> Result<(Tensor, Tensor)> {
     let (t, b, i) = xs.dims3()?;
-    let xproj = xs
-        .reshape((t * b, i))?
-        .matmul(&w_ih.t()?)?
-        .broadcast_add(bias)?;
+    let xproj = linear(&xs.reshape((t * b, i))?, w_ih, Some(bias))?;
     let xproj = xproj.reshape((t, b, xproj.dim(1)?))?;
     if fast_ops() {
         lstm_sequence_fast_masked(&xproj, (h0, c0), w_hh, keep)

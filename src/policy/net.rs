@@ -279,7 +279,13 @@ impl PolicyNet {
         let x = depth.avg_pool2d(2)?;
         let y = self.encoder.forward(&x)?;
         let y = conv_norm(&self.compress, &self.compress_norm, &y, true)?;
-        self.visual.forward(&y.flatten_from(1)?)?.relu()
+        // The few-rows product in a rollout step (`ops::linear`); candle's Linear otherwise.
+        ops::linear(
+            &y.flatten_from(1)?,
+            self.visual.weight(),
+            self.visual.bias(),
+        )?
+        .relu()
     }
 
     /// Whether [`PolicyInput::collided`] must be given: the AIM or `collision_input` reads it.
