@@ -1,6 +1,7 @@
 //! The command line: one subcommand per job, each in its own file; this module only parses and
 //! dispatches.
 
+mod compare_evals;
 mod dataset;
 mod episodes;
 mod eval;
@@ -58,6 +59,9 @@ enum Command {
     ExportPolicy(train_policy::ExportArgs),
     /// Navigation: an agent over PointNav episodes; success rate, SPL, SoftSPL, pictures.
     Eval(eval::Args),
+    /// Navigation: two `eval` runs of the same episodes compared episode by episode (won, lost,
+    /// sign test, paired SPL differences).
+    CompareEvals(compare_evals::Args),
     /// Stage I: per-step errors, drift, TUM trajectories and a picture of trained VO weights.
     EvalVo(eval_vo::Args),
     /// Stage I: a run's weights as a compact folder to ship (f16 parameters, config, meta, losses).
@@ -78,6 +82,7 @@ pub fn run() -> Result<()> {
         Command::Scene(a) => scene::run(a),
         Command::TrainVo(a) => train_vo::run(a),
         Command::TrainPolicy(a) => train_policy::run(a),
+        Command::CompareEvals(a) => compare_evals::run(a),
         Command::ExportPolicy(a) => train_policy::export(a),
         Command::Finetune(a) => train_policy::finetune(a),
         Command::Eval(a) => eval::run(a),

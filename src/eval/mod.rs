@@ -3,6 +3,7 @@
 //! average (definitions in `docs/reference.md#metrics`).
 
 pub mod agent;
+pub mod compare;
 pub mod drift;
 pub mod drift_report;
 pub mod episodes;

@@ -100,6 +100,27 @@ pub fn write_csv(path: &Path, results: &[EpisodeResult]) -> Result<()> {
     std::fs::write(path, s).with_context(|| format!("writing {}", path.display()))
 }
 
+/// Reads an `episodes.csv` written by [`write_csv`]; a malformed row is an error naming its line.
+pub fn read_csv(path: &Path) -> Result<Vec<EpisodeResult>> {
+    let text =
+        std::fs::read_to_string(path).with_context(|| format!("reading {}", path.display()))?;
+    let mut lines = text.lines();
+    if lines.next() != Some(CSV_HEADER) {
+        bail!(
+            "{}: not an episodes.csv of `uvonav eval` (its header is `{CSV_HEADER}`)",
+            path.display()
+        );
+    }
+    lines
+        .enumerate()
+        .filter(|(_, l)| !l.is_empty())
+        .map(|(i, l)| {
+            EpisodeResult::parse_csv(l)
+                .with_context(|| format!("{} line {}", path.display(), i + 2))
+        })
+        .collect()
+}
+
 /// Mean and standard deviation (over episodes) of one measure.
 #[derive(Clone, Copy, Debug, PartialEq, Serialize, Deserialize)]
 pub struct Stat {
@@ -227,6 +248,23 @@ mod tests {
         let e = ep(3, true, 0.75);
         assert_eq!(EpisodeResult::parse_csv(&e.csv_row()).unwrap(), e);
         assert!(EpisodeResult::parse_csv("1,2,3").is_err());
+    }
+
+    #[test]
+    fn episodes_csv_files_round_trip_and_bad_ones_are_named() {
+        let dir = tempfile::tempdir().unwrap();
+        let path = dir.path().join("episodes.csv");
+        let r = vec![ep(0, true, 0.75), ep(1, false, 0.0)];
+        write_csv(&path, &r).unwrap();
+        assert_eq!(read_csv(&path).unwrap(), r);
+        std::fs::write(&path, "a,b\n1,2\n").unwrap();
+        assert!(read_csv(&path)
+            .unwrap_err()
+            .to_string()
+            .contains("not an episodes.csv"));
+        std::fs::write(&path, format!("{CSV_HEADER}\n{}\n1,2\n", r[0].csv_row())).unwrap();
+        let e = format!("{:#}", read_csv(&path).unwrap_err());
+        assert!(e.contains("line 3"), "{e}");
     }
 
     #[test]
