@@ -86,7 +86,9 @@ pub struct Args {
     actuation: super::ActuationArg,
     #[arg(long, default_value_t = 0.5)]
     noise_multiplier: f32,
-    /// Environments stepped together (does not change the results).
+    /// Environments stepped together. Up to 31 the results do not depend on it; from 32 the
+    /// encoder's 5x8 maps take another product layout (`ops::AUTO_PAIRS_WIDE_MIN_BATCH`), whose
+    /// rounding differs in the last bits.
     #[arg(long, default_value_t = 8)]
     envs: usize,
     /// Top-down pictures of the first K episodes.

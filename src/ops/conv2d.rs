@@ -29,7 +29,8 @@ pub enum ConvStrategy {
     #[value(help = "one product per kernel tap (the tiniest maps)")]
     Taps,
     /// Taps for maps of at most `AUTO_TAPS_MAX_PIXELS` output pixels and pairs for maps of at
-    /// most `AUTO_PAIRS_MAX_PIXELS` (kernels over 1x1 only); per
+    /// most `AUTO_PAIRS_MAX_PIXELS` (kernels over 1x1 only; `AUTO_PAIRS_WIDE_MAX_PIXELS` in
+    /// batches of at least `AUTO_PAIRS_WIDE_MIN_BATCH`); per
     /// image for maps of at least `AUTO_MIN_PIXELS` when there are at least as many images as
     /// threads; batched otherwise (small maps, or a batch too small to spread).
     #[value(help = "by map size, as measured in BENCHMARKS.md")]
@@ -51,6 +52,19 @@ pub const AUTO_MIN_PIXELS: usize = 16;
 /// pixels (8x8 maps) the results were mixed, so 8x8 stays unfolded.
 pub const AUTO_PAIRS_MAX_PIXELS: usize = 16;
 
+/// Output pixels per image up to which `Auto` also goes by pixel pairs when the batch holds at
+/// least `AUTO_PAIRS_WIDE_MIN_BATCH` images (kernels wider than 1x1): the policy's 5x8 maps
+/// (128 x 72 depth, layer 2) in a PPO minibatch. `cargo xtask bench conv2d --shape
+/// N,C,5,8,C,3,1 --conv per-image,pairs` (forward + backward, ms, 2-vCPU AMD EPYC, 2026-12-25):
+/// 256 images of 64 channels 17.8-28.5 by pairs against 26.3-41.0 per image (four runs), 32
+/// channels 5.3 against 10.6; 32 and 64 images 0.8-3.7 against 1.7-5.4 (64 channels, 64
+/// images: 8.3 and 8.3 once); 8 images (a rollout step) 1.05 against 1.08 and 0.38 against 0.33,
+/// a tie, so small batches stay per image. On the 9x16 maps (144 pixels) per image wins (33-36
+/// against 36-43 ms, 256 x 32 channels).
+pub const AUTO_PAIRS_WIDE_MAX_PIXELS: usize = 40;
+/// See `AUTO_PAIRS_WIDE_MAX_PIXELS`.
+pub const AUTO_PAIRS_WIDE_MIN_BATCH: usize = 32;
+
 /// Output pixels per image up to which `Auto` goes by taps. Timed alone (f32, 32 images, the
 /// best of 40 calls, forward / input gradient / weight gradient, ms), pairs against taps:
 /// 2x2 maps of 256 channels 0.80 / 0.84 / 2.5 against 0.53-0.61 / 0.79-0.83 / 0.94-0.96, and
@@ -71,12 +85,19 @@ pub fn set_conv_strategy(s: ConvStrategy) {
 }
 
 /// The layout this convolution runs in under the current strategy (never `Auto`).
-fn layout(g: &Geom) -> ConvStrategy {
+pub(super) fn layout(g: &Geom) -> ConvStrategy {
     match STRATEGY.with(|c| c.get()) {
         ConvStrategy::Auto if g.p() <= AUTO_TAPS_MAX_PIXELS && g.kh * g.kw > 1 => {
             ConvStrategy::Taps
         }
         ConvStrategy::Auto if g.p() <= AUTO_PAIRS_MAX_PIXELS && g.kh * g.kw > 1 => {
+            ConvStrategy::Pairs
+        }
+        ConvStrategy::Auto
+            if g.p() <= AUTO_PAIRS_WIDE_MAX_PIXELS
+                && g.n >= AUTO_PAIRS_WIDE_MIN_BATCH
+                && g.kh * g.kw > 1 =>
+        {
             ConvStrategy::Pairs
         }
         ConvStrategy::Auto if g.p() < AUTO_MIN_PIXELS || !split_over_batch(g.n) => {

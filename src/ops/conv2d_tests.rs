@@ -27,7 +27,7 @@ type Case = (
 /// stride phases; with sides that are multiples of the stride, whole phase planes, as the 7x7
 /// stem's does); and tiny maps, which `Auto` runs by pixel pairs: a
 /// 2x2 map (3x3 kernel, padding 1), a 2x1 map by a 1x1 kernel, and a 4x3 map to 2x2 with stride 2.
-const CASES: [Case; 15] = [
+const CASES: [Case; 16] = [
     (1, 3, 7, 5, 5, 3, 3, 1, 0),
     (1, 3, 7, 5, 5, 3, 3, 2, 1),
     (2, 8, 7, 5, 13, 3, 3, 1, 1),
@@ -48,7 +48,30 @@ const CASES: [Case; 15] = [
     (2, 3, 8, 6, 4, 7, 7, 2, 3),
     (1, 3, 6, 8, 5, 5, 5, 2, 2),
     (2, 2, 9, 6, 3, 7, 7, 3, 3),
+    // A 5x8 map in a batch of 32, which `Auto` runs by pairs (the policy's layer-2 maps).
+    (32, 3, 5, 8, 4, 3, 3, 1, 1),
 ];
+
+/// `Auto`'s layouts at the policy's sizes: the 5x8 maps by pairs in a minibatch (32 or more
+/// images) and per image in a rollout step (8), the 9x16 maps per image, a 1x1 kernel never by
+/// pairs, the 3x4 maps by pairs and the 2x2 ones by taps at any batch.
+#[test]
+fn auto_layout_follows_map_size_and_batch() {
+    use super::conv2d::layout;
+    use super::im2col::Geom;
+    let at = |n: usize, (h, w): (usize, usize), k: usize, stride: usize| {
+        let g = Geom::new((n, 8, h, w), (8, 8, k, k), stride, k / 2).expect("valid shape");
+        layout(&g)
+    };
+    set_conv_strategy(ConvStrategy::Auto);
+    assert_eq!(at(256, (5, 8), 3, 1), ConvStrategy::Pairs);
+    assert_eq!(at(32, (9, 16), 3, 2), ConvStrategy::Pairs);
+    assert_eq!(at(8, (5, 8), 3, 1), ConvStrategy::PerImage);
+    assert_eq!(at(256, (9, 16), 3, 1), ConvStrategy::PerImage);
+    assert_ne!(at(256, (5, 8), 1, 1), ConvStrategy::Pairs);
+    assert_eq!(at(8, (3, 4), 3, 1), ConvStrategy::Pairs);
+    assert_eq!(at(8, (2, 2), 3, 1), ConvStrategy::Taps);
+}
 
 fn inputs(case: Case, dtype: DType) -> Result<(Tensor, Tensor)> {
     let (n, c, h, w, o, kh, kw, _, _) = case;

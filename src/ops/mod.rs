@@ -36,7 +36,8 @@ mod test_util;
 mod warp;
 
 pub use conv2d::{
-    set_conv_strategy, ConvStrategy, AUTO_MIN_PIXELS, AUTO_PAIRS_MAX_PIXELS, AUTO_TAPS_MAX_PIXELS,
+    set_conv_strategy, ConvStrategy, AUTO_MIN_PIXELS, AUTO_PAIRS_MAX_PIXELS,
+    AUTO_PAIRS_WIDE_MAX_PIXELS, AUTO_PAIRS_WIDE_MIN_BATCH, AUTO_TAPS_MAX_PIXELS,
 };
 pub use cue_l1::{cue_l1_fast, cue_l1_plain, CueL1};
 pub use eltwise::{op_times, set_op_timing};

@@ -34,6 +34,9 @@ pub struct Args {
     /// Skip the per-op table.
     #[arg(long)]
     no_table: bool,
+    /// Time the update alone (no inference line): for a profiler's view of the update.
+    #[arg(long)]
+    update_only: bool,
     /// Per-op table with every convolution shape and its three passes apart.
     #[arg(long)]
     detail: bool,
@@ -86,11 +89,11 @@ pub fn run(a: &Args) -> Result<()> {
         aim: None,
     };
     let mut state = RecurrentState::zeros(&cfg, n, &dev)?;
-    for _ in 0..3 {
+    for _ in 0..if a.update_only { 0 } else { 3 } {
         net.forward(&x, &state)?;
     }
     let mut best = 0f64;
-    for _ in 0..a.repeats {
+    for _ in 0..if a.update_only { 0 } else { a.repeats } {
         let t0 = Instant::now();
         let mut k = 0;
         while t0.elapsed().as_secs_f64() < 2.0 {
@@ -101,10 +104,12 @@ pub fn run(a: &Args) -> Result<()> {
         }
         best = best.max((k * n) as f64 / t0.elapsed().as_secs_f64());
     }
-    println!(
-        "policy-infer res={w}x{h} width={} envs={n}: {best:.1} steps/s",
-        a.width
-    );
+    if !a.update_only {
+        println!(
+            "policy-infer res={w}x{h} width={} envs={n}: {best:.1} steps/s",
+            a.width
+        );
+    }
 
     // The PPO update over a T x N rollout of random data.
     let px = w * h;
