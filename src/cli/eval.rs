@@ -86,9 +86,10 @@ pub struct Args {
     actuation: super::ActuationArg,
     #[arg(long, default_value_t = 0.5)]
     noise_multiplier: f32,
-    /// Environments stepped together. Up to 31 the results do not depend on it; from 32 the
-    /// encoder's 5x8 maps take another product layout (`ops::AUTO_PAIRS_WIDE_MIN_BATCH`), whose
-    /// rounding differs in the last bits.
+    /// Environments stepped together. The products' layouts depend on the batch (the few-rows
+    /// product up to 16 environments, the 5x8 maps by pixel pairs from
+    /// `ops::AUTO_PAIRS_WIDE_MIN_BATCH`), so another count can round differently in the last
+    /// bits and, rarely, change an action; the reported figures use the default.
     #[arg(long, default_value_t = 8)]
     envs: usize,
     /// Top-down pictures of the first K episodes.

@@ -56,11 +56,11 @@ pub const AUTO_PAIRS_MAX_PIXELS: usize = 16;
 /// least `AUTO_PAIRS_WIDE_MIN_BATCH` images (kernels wider than 1x1): the policy's 5x8 maps
 /// (128 x 72 depth, layer 2) in a PPO minibatch. `cargo xtask bench conv2d --shape
 /// N,C,5,8,C,3,1 --conv per-image,pairs` (forward + backward, ms, 2-vCPU AMD EPYC, 2026-12-25):
-/// 256 images of 64 channels 17.8-28.5 by pairs against 26.3-41.0 per image (four runs), 32
-/// channels 5.3 against 10.6; 32 and 64 images 0.8-3.7 against 1.7-5.4 (64 channels, 64
+/// 256 images of 64 channels 17.8-28.5 by pairs against 26.3-41.0 per image in four runs (a
+/// fifth, the first, 34.1 against 27.2), 32 channels 5.3 against 10.6; 32 and 64 images 0.8-3.7 against 1.7-5.4 (64 channels, 64
 /// images: 8.3 and 8.3 once); 8 images (a rollout step) 1.05 against 1.08 and 0.38 against 0.33,
-/// a tie, so small batches stay per image. On the 9x16 maps (144 pixels) per image wins (33-36
-/// against 36-43 ms, 256 x 32 channels).
+/// a tie, so small batches stay per image. On the 9x16 maps (144 pixels) per image wins (30-36
+/// against 35-43 ms, 256 x 32 channels, four runs).
 pub const AUTO_PAIRS_WIDE_MAX_PIXELS: usize = 40;
 /// See `AUTO_PAIRS_WIDE_MAX_PIXELS`.
 pub const AUTO_PAIRS_WIDE_MIN_BATCH: usize = 32;
@@ -90,13 +90,11 @@ pub(super) fn layout(g: &Geom) -> ConvStrategy {
         ConvStrategy::Auto if g.p() <= AUTO_TAPS_MAX_PIXELS && g.kh * g.kw > 1 => {
             ConvStrategy::Taps
         }
-        ConvStrategy::Auto if g.p() <= AUTO_PAIRS_MAX_PIXELS && g.kh * g.kw > 1 => {
-            ConvStrategy::Pairs
-        }
         ConvStrategy::Auto
-            if g.p() <= AUTO_PAIRS_WIDE_MAX_PIXELS
-                && g.n >= AUTO_PAIRS_WIDE_MIN_BATCH
-                && g.kh * g.kw > 1 =>
+            if g.kh * g.kw > 1
+                && (g.p() <= AUTO_PAIRS_MAX_PIXELS
+                    || (g.p() <= AUTO_PAIRS_WIDE_MAX_PIXELS
+                        && g.n >= AUTO_PAIRS_WIDE_MIN_BATCH)) =>
         {
             ConvStrategy::Pairs
         }

@@ -241,7 +241,7 @@ mod tests {
 
     #[test]
     fn matches_the_definition_in_every_case_of_shape_and_threading() {
-        // Odd sizes (tails of the 8 lanes and the 4-row blocks), strided rows of lhs and dst,
+        // Odd sizes (tails of the 16 lanes and the 4-row blocks), strided rows of lhs and dst,
         // and a product large enough to be split over two threads.
         for &(m, n, k) in &[
             (1, 1, 1),
@@ -252,40 +252,38 @@ mod tests {
             (8, 2048, 64),
             (6, 513, 40),
         ] {
-            {
-                for accumulate in [false, true] {
-                    let (lhs_rs, dst_rs) = (k + 3, n + 5);
-                    let lhs = values(m * lhs_rs, 1);
-                    let dst = values(m * dst_rs, 2);
-                    let (rhs, strides) = (values(n * (k + 2), 3), (1, k + 2));
-                    let want = reference(
-                        (m, n, k),
-                        &dst,
-                        dst_rs,
-                        accumulate,
-                        &lhs,
-                        lhs_rs,
-                        &rhs,
-                        strides,
+            for accumulate in [false, true] {
+                let (lhs_rs, dst_rs) = (k + 3, n + 5);
+                let lhs = values(m * lhs_rs, 1);
+                let dst = values(m * dst_rs, 2);
+                let (rhs, strides) = (values(n * (k + 2), 3), (1, k + 2));
+                let want = reference(
+                    (m, n, k),
+                    &dst,
+                    dst_rs,
+                    accumulate,
+                    &lhs,
+                    lhs_rs,
+                    &rhs,
+                    strides,
+                );
+                let mut got = dst.clone();
+                product(
+                    (m, n, k),
+                    &mut got,
+                    dst_rs,
+                    accumulate,
+                    &lhs,
+                    lhs_rs,
+                    &rhs,
+                    strides,
+                )
+                .expect("a supported layout");
+                for (i, (g, w)) in got.iter().zip(&want).enumerate() {
+                    assert!(
+                        (g - w).abs() < 1e-9,
+                        "{m}x{n}x{k} acc {accumulate} [{i}]: {g} vs {w}"
                     );
-                    let mut got = dst.clone();
-                    product(
-                        (m, n, k),
-                        &mut got,
-                        dst_rs,
-                        accumulate,
-                        &lhs,
-                        lhs_rs,
-                        &rhs,
-                        strides,
-                    )
-                    .expect("a supported layout");
-                    for (i, (g, w)) in got.iter().zip(&want).enumerate() {
-                        assert!(
-                            (g - w).abs() < 1e-9,
-                            "{m}x{n}x{k} acc {accumulate} [{i}]: {g} vs {w}"
-                        );
-                    }
                 }
             }
         }

@@ -1,6 +1,7 @@
 //! `cargo xtask bench conv2d`: one convolution shape, uvonav's fast path against plain candle
 //! (or, with `--conv`, the fast path in one layout only: how the `Auto` thresholds are measured).
 
+use super::train_step::median;
 use anyhow::{bail, Result};
 use candle_core::{Device, Tensor, Var};
 use std::time::Instant;
@@ -46,8 +47,7 @@ fn time(seconds: f64, f: &dyn Fn() -> Result<()>) -> Result<f64> {
         f()?;
         v.push(t.elapsed().as_secs_f64());
     }
-    v.sort_by(|a, b| a.total_cmp(b));
-    Ok(v[v.len() / 2])
+    Ok(median(v))
 }
 
 /// Forward, and forward + backward, median of timed repeats, per variant of the shape.

@@ -88,23 +88,23 @@ pub fn run(a: &Args) -> Result<()> {
         collided: None,
         aim: None,
     };
-    let mut state = RecurrentState::zeros(&cfg, n, &dev)?;
-    for _ in 0..if a.update_only { 0 } else { 3 } {
-        net.forward(&x, &state)?;
-    }
-    let mut best = 0f64;
-    for _ in 0..if a.update_only { 0 } else { a.repeats } {
-        let t0 = Instant::now();
-        let mut k = 0;
-        while t0.elapsed().as_secs_f64() < 2.0 {
-            let o = net.forward(&x, &state)?;
-            let _ = o.logits.to_vec3::<f32>()?;
-            state = o.state.detach();
-            k += 1;
-        }
-        best = best.max((k * n) as f64 / t0.elapsed().as_secs_f64());
-    }
     if !a.update_only {
+        let mut state = RecurrentState::zeros(&cfg, n, &dev)?;
+        for _ in 0..3 {
+            net.forward(&x, &state)?;
+        }
+        let mut best = 0f64;
+        for _ in 0..a.repeats {
+            let t0 = Instant::now();
+            let mut k = 0;
+            while t0.elapsed().as_secs_f64() < 2.0 {
+                let o = net.forward(&x, &state)?;
+                let _ = o.logits.to_vec3::<f32>()?;
+                state = o.state.detach();
+                k += 1;
+            }
+            best = best.max((k * n) as f64 / t0.elapsed().as_secs_f64());
+        }
         println!(
             "policy-infer res={w}x{h} width={} envs={n}: {best:.1} steps/s",
             a.width
