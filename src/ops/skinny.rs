@@ -92,7 +92,8 @@ pub(super) fn product<T: Real>(
 }
 
 /// Output columns `c0 .. c0 + out[r].len()` of every row; column c's weights start at
-/// `rhs[c * col_stride]`.
+/// `rhs[c * col_stride]`. Each column's weights are read once for all the rows (the blocks
+/// after the first find them in the first-level cache).
 fn columns<T: Real>(
     lhs: &[&[T]],
     rhs: &[T],
@@ -106,21 +107,44 @@ fn columns<T: Real>(
     for c in 0..w {
         let col = &rhs[(c0 + c) * col_stride..][..k];
         for (rows, outs) in lhs.chunks(ROW_BLOCK).zip(out.chunks_mut(ROW_BLOCK)) {
-            let sums = dots(rows, col);
-            for (o, s) in outs.iter_mut().zip(sums) {
-                o[c] = if accumulate { o[c] + s } else { s };
+            // The row count as a constant, so that the block's partial sums stay in registers.
+            // With a run-time count they were kept on the stack, every multiply-add a load and
+            // a store, and a rollout step's products ran at half speed (13% of a PPO training
+            // run in a profile, 2026-12-25). The sums, and their order, are the same.
+            let mut put = |sums: &[T]| {
+                for (o, &s) in outs.iter_mut().zip(sums) {
+                    o[c] = if accumulate { o[c] + s } else { s };
+                }
+            };
+            match rows.len() {
+                4 => put(&dots::<T, 4>(rows.try_into().expect("4 rows"), col)),
+                3 => put(&dots::<T, 3>(rows.try_into().expect("3 rows"), col)),
+                2 => put(&dots::<T, 2>(rows.try_into().expect("2 rows"), col)),
+                _ => put(&dots::<T, 1>(rows.try_into().expect("1 row"), col)),
             }
         }
     }
 }
 
-/// The dot products of up to [`ROW_BLOCK`] rows with one column, each row's sum kept in
-/// [`LANES`] partial sums so the loop vectorises; the column is read once for all of them.
+/// The dot products of `R` rows with one column, each row's sum kept in [`LANES`] partial sums
+/// (then added in lane order, then the tail past the last whole chunk); the column is read
+/// once for all of them.
 #[inline(always)]
-fn dots<T: Real>(rows: &[&[T]], col: &[T]) -> [T; ROW_BLOCK] {
+fn dots<T: Real, const R: usize>(rows: &[&[T]; R], col: &[T]) -> [T; R] {
+    #[cfg(all(target_arch = "x86_64", target_feature = "fma"))]
+    if std::any::TypeId::of::<T>() == std::any::TypeId::of::<f32>() {
+        // SAFETY: T is f32 (checked above), so the casts only rename the element type; FMA
+        // (and with it AVX) is enabled at compile time.
+        let sums = unsafe {
+            let rows: &[&[f32]; R] = &*(rows as *const [&[T]; R]).cast();
+            let col: &[f32] = std::slice::from_raw_parts(col.as_ptr().cast(), col.len());
+            dots_f32::<R>(rows, col)
+        };
+        return std::array::from_fn(|r| T::from_f64(sums[r] as f64));
+    }
     let k = col.len();
     let whole = k - k % LANES;
-    let mut acc = [[T::ZERO; LANES]; ROW_BLOCK];
+    let mut acc = [[T::ZERO; LANES]; R];
     for (j, y) in col[..whole].chunks_exact(LANES).enumerate() {
         let y: &[T; LANES] = y.try_into().expect("a whole chunk");
         for (a, row) in acc.iter_mut().zip(rows) {
@@ -130,7 +154,7 @@ fn dots<T: Real>(rows: &[&[T]], col: &[T]) -> [T; ROW_BLOCK] {
             }
         }
     }
-    let mut out = [T::ZERO; ROW_BLOCK];
+    let mut out = [T::ZERO; R];
     for ((o, a), row) in out.iter_mut().zip(&acc).zip(rows) {
         let mut s = T::ZERO;
         for &v in a {
@@ -142,6 +166,54 @@ fn dots<T: Real>(rows: &[&[T]], col: &[T]) -> [T; ROW_BLOCK] {
         *o = s;
     }
     out
+}
+
+/// [`dots`] for f32 in AVX registers: the same partial sums, lane for lane, in the same order,
+/// so the results are bit for bit those of the generic loop. (The generic loop, compiled, kept
+/// its partial sums on the stack, every multiply-add a load and a store: a rollout step's
+/// products ran at half speed, 13% of a PPO training run in a profile, 2026-12-25.)
+///
+/// # Safety
+/// FMA must be available (it is enabled at compile time where this is called).
+#[cfg(all(target_arch = "x86_64", target_feature = "fma"))]
+#[inline(always)]
+unsafe fn dots_f32<const R: usize>(rows: &[&[f32]; R], col: &[f32]) -> [f32; R] {
+    use std::arch::x86_64::*;
+    const { assert!(LANES == 16) };
+    let k = col.len();
+    let whole = k - k % LANES;
+    for row in rows {
+        assert!(row.len() >= k);
+    }
+    // SAFETY: every load reads 8 f32 at j + 0 or j + 8 for j + 16 <= whole <= k, inside `col`
+    // and inside each row (checked above); unaligned loads.
+    unsafe {
+        let mut acc = [[_mm256_setzero_ps(); 2]; R];
+        let mut j = 0;
+        while j < whole {
+            let y0 = _mm256_loadu_ps(col.as_ptr().add(j));
+            let y1 = _mm256_loadu_ps(col.as_ptr().add(j + 8));
+            for r in 0..R {
+                let x = rows[r].as_ptr().add(j);
+                acc[r][0] = _mm256_fmadd_ps(_mm256_loadu_ps(x), y0, acc[r][0]);
+                acc[r][1] = _mm256_fmadd_ps(_mm256_loadu_ps(x.add(8)), y1, acc[r][1]);
+            }
+            j += LANES;
+        }
+        std::array::from_fn(|r| {
+            let mut lanes = [0f32; LANES];
+            _mm256_storeu_ps(lanes.as_mut_ptr(), acc[r][0]);
+            _mm256_storeu_ps(lanes.as_mut_ptr().add(8), acc[r][1]);
+            let mut s = 0f32;
+            for v in lanes {
+                s += v;
+            }
+            for q in whole..k {
+                s = rows[r][q].mul_add(col[q], s);
+            }
+            s
+        })
+    }
 }
 
 /// `x W^T` for a linear layer's weights `W` (out x in) and a batch `x` (rows x in) of at most
@@ -283,6 +355,50 @@ mod tests {
                     assert!(
                         (g - w).abs() < 1e-9,
                         "{m}x{n}x{k} acc {accumulate} [{i}]: {g} vs {w}"
+                    );
+                }
+            }
+        }
+    }
+
+    #[test]
+    fn f32_sums_are_bit_for_bit_those_of_the_lane_order_loop() {
+        // The f32 path (registers, where the target has FMA) against the loop it replaces,
+        // written out: 16 lane sums fused-multiply-added in order, added in lane order, then
+        // the tail. Every row count of a block (1-4) and two blocks, with and without a tail.
+        for &(m, n, k) in &[
+            (1, 3, 16),
+            (2, 5, 40),
+            (3, 4, 7),
+            (4, 9, 512),
+            (8, 6, 2048),
+            (7, 5, 100),
+        ] {
+            let lhs: Vec<f32> = values(m * k, 4).iter().map(|&v| v as f32).collect();
+            let rhs: Vec<f32> = values(n * k, 5).iter().map(|&v| v as f32).collect();
+            let mut got = vec![0f32; m * n];
+            product((m, n, k), &mut got, n, false, &lhs, k, &rhs, (1, k)).expect("layout");
+            let whole = k - k % LANES;
+            for r in 0..m {
+                for c in 0..n {
+                    let (x, y) = (&lhs[r * k..][..k], &rhs[c * k..][..k]);
+                    let mut lanes = [0f32; LANES];
+                    for j in (0..whole).step_by(LANES) {
+                        for l in 0..LANES {
+                            lanes[l] = x[j + l].mul_add(y[j + l], lanes[l]);
+                        }
+                    }
+                    let mut s = 0f32;
+                    for v in lanes {
+                        s += v;
+                    }
+                    for q in whole..k {
+                        s = x[q].mul_add(y[q], s);
+                    }
+                    assert_eq!(
+                        got[r * n + c].to_bits(),
+                        s.to_bits(),
+                        "{m}x{n}x{k} ({r}, {c})"
                     );
                 }
             }
