@@ -107,10 +107,8 @@ fn columns<T: Real>(
     for c in 0..w {
         let col = &rhs[(c0 + c) * col_stride..][..k];
         for (rows, outs) in lhs.chunks(ROW_BLOCK).zip(out.chunks_mut(ROW_BLOCK)) {
-            // The row count as a constant, so that the block's partial sums stay in registers.
-            // With a run-time count they were kept on the stack, every multiply-add a load and
-            // a store, and a rollout step's products ran at half speed (13% of a PPO training
-            // run in a profile, 2026-12-25). The sums, and their order, are the same.
+            // The row count as a constant, so that f32's partial sums stay in registers
+            // (`dots_f32`, which says why).
             let mut put = |sums: &[T]| {
                 for (o, &s) in outs.iter_mut().zip(sums) {
                     o[c] = if accumulate { o[c] + s } else { s };
