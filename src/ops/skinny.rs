@@ -152,18 +152,21 @@ fn dots<T: Real, const R: usize>(rows: &[&[T]; R], col: &[T]) -> [T; R] {
             }
         }
     }
-    let mut out = [T::ZERO; R];
-    for ((o, a), row) in out.iter_mut().zip(&acc).zip(rows) {
-        let mut s = T::ZERO;
-        for &v in a {
-            s += v;
-        }
-        for q in whole..k {
-            s = row[q].mul_add(col[q], s);
-        }
-        *o = s;
+    std::array::from_fn(|r| finish(&acc[r], rows[r], col, whole))
+}
+
+/// One row's dot product from its [`LANES`] partial sums: added in lane order, then the tail
+/// `whole..` of the row and column, fused-multiply-added in order.
+#[inline(always)]
+fn finish<T: Real>(lanes: &[T; LANES], row: &[T], col: &[T], whole: usize) -> T {
+    let mut s = T::ZERO;
+    for &v in lanes {
+        s += v;
     }
-    out
+    for q in whole..col.len() {
+        s = row[q].mul_add(col[q], s);
+    }
+    s
 }
 
 /// [`dots`] for f32 in AVX registers: the same partial sums, lane for lane, in the same order,
@@ -202,14 +205,7 @@ unsafe fn dots_f32<const R: usize>(rows: &[&[f32]; R], col: &[f32]) -> [f32; R] 
             let mut lanes = [0f32; LANES];
             _mm256_storeu_ps(lanes.as_mut_ptr(), acc[r][0]);
             _mm256_storeu_ps(lanes.as_mut_ptr().add(8), acc[r][1]);
-            let mut s = 0f32;
-            for v in lanes {
-                s += v;
-            }
-            for q in whole..k {
-                s = rows[r][q].mul_add(col[q], s);
-            }
-            s
+            finish(&lanes, rows[r], col, whole)
         })
     }
 }
