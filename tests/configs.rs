@@ -174,6 +174,24 @@ fn policy_configs_check_the_success_radius_and_sync_frac() {
         .noise_spec()
         .unwrap();
     assert_eq!((spec.rgb_sigma, spec.redwood), (Some(0.05), true));
+    // The path penalty: habitat's reward (0) unless a run asks; never negative.
+    assert_eq!(tight.env.path_penalty_per_m, 0.0);
+    let path = |name: &str| {
+        TrainPolicyConfig::load(&dir.join(name))
+            .unwrap()
+            .env
+            .path_penalty_per_m
+    };
+    assert_eq!(path("oracle-cpu-path.toml"), 0.25);
+    assert_eq!(path("oracle-cpu-path2.toml"), 0.5);
+    let e = refused(
+        "success_distance_m = 0.2",
+        "success_distance_m = 0.2\npath_penalty_per_m = -0.1",
+    );
+    assert!(
+        e.contains("env.path_penalty_per_m must be finite and at least 0"),
+        "{e}"
+    );
 }
 
 /// A policy config may be an overlay on a `base` (as the VO's are): Table II rows 7-9 are row

@@ -64,6 +64,9 @@ pub struct EnvConfig {
     /// Success (and its reward) needs a stop closer than this: 0.36 m, the standard; only a
     /// training run sets another (`EpisodeMeasures::with_success_distance`).
     pub success_distance_m: f32,
+    /// Reward taken per metre walked: 0, habitat's reward; only a training run sets another
+    /// (`EpisodeMeasures::with_path_penalty`).
+    pub path_penalty_per_m: f32,
 }
 
 impl Default for EnvConfig {
@@ -75,6 +78,7 @@ impl Default for EnvConfig {
             turn_step_rad: 10f32.to_radians(),
             max_steps: MAX_EPISODE_STEPS,
             success_distance_m: SUCCESS_DISTANCE_M,
+            path_penalty_per_m: 0.0,
         }
     }
 }
@@ -164,7 +168,8 @@ impl NavEnv {
         };
         Ok(Self {
             measures: EpisodeMeasures::new(d0, start)
-                .with_success_distance(config.success_distance_m),
+                .with_success_distance(config.success_distance_m)
+                .with_path_penalty(config.path_penalty_per_m),
             assets,
             config,
             state,

@@ -82,6 +82,11 @@ pub struct EnvSection {
     /// whose goal estimate drifts, to stop nearer its estimate.
     #[serde(default = "default_success_distance")]
     pub success_distance_m: f32,
+    /// Training only: reward taken per metre the agent walks (default 0, habitat's reward).
+    /// habitat's progress term adds up to `d0 - dT` whatever the path, so a detour costs only
+    /// the slack of its steps; SPL divides by the path's length, and this charges it.
+    #[serde(default, skip_serializing_if = "is_zero")]
+    pub path_penalty_per_m: f32,
     /// Training only: sensor noise on what the agent sees, written as `uvonav eval --noise`
     /// takes it (`none`, `rgb=SIGMA`, `redwood`, `rgb=SIGMA,redwood`): the paper's Table IV
     /// agents meet their noise in training. Each environment draws its own noise stream.
@@ -101,6 +106,10 @@ impl EnvSection {
 
 fn default_success_distance() -> f32 {
     sim::task::measures::SUCCESS_DISTANCE_M
+}
+
+fn is_zero(x: &f32) -> bool {
+    *x == 0.0
 }
 
 /// One phase of a run. Phases follow each other; each sets how the acting policy is mixed with
@@ -224,6 +233,11 @@ impl TrainPolicyConfig {
                 && self.env.success_distance_m <= sim::task::measures::SUCCESS_DISTANCE_M,
             "env.success_distance_m must be in (0, 0.36], not {}",
             self.env.success_distance_m
+        );
+        anyhow::ensure!(
+            self.env.path_penalty_per_m.is_finite() && self.env.path_penalty_per_m >= 0.0,
+            "env.path_penalty_per_m must be finite and at least 0, not {}",
+            self.env.path_penalty_per_m
         );
         self.env.noise_spec()?;
         anyhow::ensure!(

@@ -87,6 +87,7 @@ pub fn train_with(cfg: &TrainPolicyConfig, out: &Path, comm: &dyn Comm) -> Resul
     let env_config = EnvConfig {
         camera: camera.clone(),
         success_distance_m: cfg.env.success_distance_m,
+        path_penalty_per_m: cfg.env.path_penalty_per_m,
         ..EnvConfig::default()
     };
     let meta = PolicyMeta {
@@ -116,6 +117,12 @@ pub fn train_with(cfg: &TrainPolicyConfig, out: &Path, comm: &dyn Comm) -> Resul
             "train-policy: success needs a stop within {} m in training (evaluation: {} m)",
             cfg.env.success_distance_m,
             sim::task::measures::SUCCESS_DISTANCE_M
+        );
+    }
+    if cfg.env.path_penalty_per_m > 0.0 && rank == 0 {
+        eprintln!(
+            "train-policy: {} of reward taken per metre walked in training (evaluation: 0)",
+            cfg.env.path_penalty_per_m
         );
     }
     let (n, t_len) = (cfg.train.envs, cfg.train.rollout_steps);

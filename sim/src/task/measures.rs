@@ -68,6 +68,8 @@ pub struct EpisodeMeasures {
     /// Success needs `stop` strictly closer than this ([`SUCCESS_DISTANCE_M`] unless a training
     /// run asks for a tighter one).
     success_distance_m: f32,
+    /// Reward taken per metre the agent's feet move (0 unless a training run asks for it).
+    path_penalty_per_m: f32,
     prev_pos: Vec3,
     distance_m: f32,
     path_length_m: f32,
@@ -82,6 +84,7 @@ impl EpisodeMeasures {
         Self {
             d0_m: d0_geodesic_m,
             success_distance_m: SUCCESS_DISTANCE_M,
+            path_penalty_per_m: 0.0,
             prev_pos: start_pos,
             distance_m: d0_geodesic_m,
             path_length_m: 0.0,
@@ -100,15 +103,27 @@ impl EpisodeMeasures {
         self
     }
 
+    /// The same measures with `c` of reward taken per metre of path: a training-only shaping
+    /// that SPL rewards and habitat's reward does not. habitat's progress term telescopes to
+    /// `d0 - dT` whatever the path, so a detour costs only its steps' slack; with `c` it also
+    /// costs `c` per metre walked, and an episode's rewards add up to
+    /// `-0.01 * steps + (d0 - dT) - c * path length + 2.5 * success`. Evaluation keeps 0.
+    pub fn with_path_penalty(mut self, c: f32) -> Self {
+        self.path_penalty_per_m = c;
+        self
+    }
+
     /// Records one action that left the agent's feet at `pos`, `geodesic_now_m` from the goal, and
-    /// returns its reward `-0.01 + (d_prev - d_now) + 2.5 * success`. A step after the episode is
+    /// returns its reward `-0.01 + (d_prev - d_now) + 2.5 * success` (less the path penalty of
+    /// [`with_path_penalty`](Self::with_path_penalty), where set). A step after the episode is
     /// done changes nothing and pays 0.
     pub fn step(&mut self, pos: Vec3, geodesic_now_m: f32, called_stop: bool) -> f32 {
         if self.is_done() {
             return 0.0;
         }
         self.steps += 1;
-        self.path_length_m += (pos - self.prev_pos).length();
+        let moved_m = (pos - self.prev_pos).length();
+        self.path_length_m += moved_m;
         self.prev_pos = pos;
         // An unreachable reading (a pose off the grid) would make the progress term infinite or
         // NaN and poison the return: it pays no progress instead.
@@ -120,7 +135,8 @@ impl EpisodeMeasures {
         self.distance_m = geodesic_now_m;
         self.stopped = called_stop;
         self.success = called_stop && geodesic_now_m < self.success_distance_m;
-        SLACK_REWARD + progress_m + if self.success { SUCCESS_REWARD } else { 0.0 }
+        let path_cost = self.path_penalty_per_m * moved_m;
+        SLACK_REWARD + progress_m - path_cost + if self.success { SUCCESS_REWARD } else { 0.0 }
     }
 
     /// True once `stop` was called or the step limit reached.
@@ -247,6 +263,27 @@ mod tests {
             run(EpisodeMeasures::new(4.0, Vec3::ZERO).with_success_distance(0.2));
         assert!(ok && !tight);
         assert!((r_ok - r_tight - SUCCESS_REWARD).abs() < 1e-6);
+    }
+
+    #[test]
+    fn the_path_penalty_charges_each_metre_walked_and_nothing_for_a_blocked_step() {
+        // The detour of the test above (3 + 4 m of path for d0 = 5 m) at 0.25 per metre, with a
+        // step against a wall (the feet stay put) between its two legs.
+        let mut m = EpisodeMeasures::new(5.0, Vec3::ZERO).with_path_penalty(0.25);
+        let r1 = m.step(Vec3::new(3.0, 0.0, 0.0), 3.0, false);
+        assert!(close(r1, -0.01 + 2.0 - 0.75), "{r1}");
+        let blocked = m.step(Vec3::new(3.0, 0.0, 0.0), 3.0, false);
+        assert!(close(blocked, -0.01), "{blocked}");
+        let r2 = m.step(Vec3::new(3.0, 0.0, 4.0), 0.2, false);
+        assert!(close(r2, -0.01 + 2.8 - 1.0), "{r2}");
+        let r3 = m.step(Vec3::new(3.0, 0.0, 4.0), 0.2, true);
+        assert!(close(r3, -0.01 + 2.5), "{r3}");
+        // The episode's rewards: slack, d0 - dT, minus 0.25 of the 7 m walked, and the bonus.
+        let total = r1 + blocked + r2 + r3;
+        assert!(close(total, -0.04 + 4.8 - 1.75 + 2.5), "total {total}");
+        // The measures themselves do not change with the penalty.
+        let x = m.metrics();
+        assert!(x.success && close(x.spl, 5.0 / 7.0) && close(x.path_length_m, 7.0));
     }
 
     #[test]
