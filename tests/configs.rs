@@ -119,8 +119,9 @@ fn every_policy_config_loads_and_round_trips() {
     );
 }
 
-/// Training's success radius and DD-PPO's `sync_frac`: the standard defaults, the tight-radius
-/// experiment's 0.2 m, and clear refusals out of range.
+/// Training's success radius, DD-PPO's `sync_frac`, the collision vector's learning-rate factor,
+/// the training noise and the path penalty: the standard defaults, the experiments' values, and
+/// clear refusals out of range.
 #[test]
 fn policy_configs_check_the_success_radius_and_sync_frac() {
     use uvonav::policy::config::TrainPolicyConfig;

@@ -82,9 +82,10 @@ pub struct EnvSection {
     /// whose goal estimate drifts, to stop nearer its estimate.
     #[serde(default = "default_success_distance")]
     pub success_distance_m: f32,
-    /// Training only: reward taken per metre the agent walks (default 0, habitat's reward).
-    /// habitat's progress term adds up to `d0 - dT` whatever the path, so a detour costs only
-    /// the slack of its steps; SPL divides by the path's length, and this charges it.
+    /// Training only: reward taken per metre the agent walks (default 0, habitat's reward; why:
+    /// `sim::task::measures::EpisodeMeasures::with_path_penalty`). Written out only when set,
+    /// so a run without it writes the `config.toml` of builds from before the key (whose
+    /// sections refuse unknown keys).
     #[serde(default, skip_serializing_if = "is_zero")]
     pub path_penalty_per_m: f32,
     /// Training only: sensor noise on what the agent sees, written as `uvonav eval --noise`
