@@ -57,6 +57,19 @@ pub fn train(cfg: &TrainPolicyConfig, out: &Path) -> Result<TrainState> {
 /// environments (its own seeds), and the gradients are averaged every minibatch, so the
 /// weights stay the same everywhere (checked at the end). Frames count all workers'.
 ///
+/// The training environments' settings from the run's config: the policy camera, and the
+/// training-only success radius and path penalty (evaluation keeps habitat's).
+fn env_config(cfg: &TrainPolicyConfig) -> EnvConfig {
+    let mut camera = CameraSpec::new(cfg.net.depth_width, cfg.net.depth_height);
+    camera.hfov_deg = cfg.env.hfov_deg;
+    EnvConfig {
+        camera,
+        success_distance_m: cfg.env.success_distance_m,
+        path_penalty_per_m: cfg.env.path_penalty_per_m,
+        ..EnvConfig::default()
+    }
+}
+
 /// Each update: a rollout (`Actors::collect`), its advantages (GAE, bootstrapped from the
 /// critic), the PPO / imitation update, the replay's imitation updates where the phase keeps
 /// one (`Imitation`), a `train.csv` row (`Log`), and a checkpoint every
@@ -82,14 +95,8 @@ pub fn train_with(cfg: &TrainPolicyConfig, out: &Path, comm: &dyn Comm) -> Resul
     };
     let (folder, resumed) = Folder::open(&out, cfg)?;
     let set = run_episodes(cfg, &folder)?;
-    let mut camera = CameraSpec::new(cfg.net.depth_width, cfg.net.depth_height);
-    camera.hfov_deg = cfg.env.hfov_deg;
-    let env_config = EnvConfig {
-        camera: camera.clone(),
-        success_distance_m: cfg.env.success_distance_m,
-        path_penalty_per_m: cfg.env.path_penalty_per_m,
-        ..EnvConfig::default()
-    };
+    let env_config = env_config(cfg);
+    let camera = env_config.camera.clone();
     let meta = PolicyMeta {
         net: cfg.net.clone(),
         goal_sensor: cfg.train.goal_sensor,
@@ -570,6 +577,56 @@ impl Log {
 #[cfg(test)]
 mod tests {
     use super::*;
+    use sim::agent::Action;
+
+    /// A run's `[env]` reaches the environments it trains in: with run 13's config
+    /// (`path_penalty_per_m = 0.5`, success within 0.2 m), a step forward pays 0.5 per metre
+    /// moved less than the same step, same seed, under habitat's reward.
+    #[test]
+    fn the_configs_env_settings_reach_the_training_environments() {
+        let root = std::path::Path::new(env!("CARGO_MANIFEST_DIR"));
+        let cfg =
+            TrainPolicyConfig::load(&root.join("configs/policy/oracle-cpu-path2.toml")).unwrap();
+        let mut with = env_config(&cfg);
+        assert_eq!(with.success_distance_m, 0.2);
+        assert_eq!(with.path_penalty_per_m, 0.5);
+        assert_eq!(
+            (with.camera.width, with.camera.height),
+            (cfg.net.depth_width, cfg.net.depth_height)
+        );
+        with.camera = CameraSpec::new(16, 12);
+        let without = EnvConfig {
+            path_penalty_per_m: 0.0,
+            ..with.clone()
+        };
+        let eps = split_episodes(Split::Val, 1, 3, Some(1)).unwrap();
+        let set = EpisodeSet::new(eps, false, "val").unwrap();
+        let walk = |config: EnvConfig| {
+            let sensors = Sensors::new("none".parse().unwrap(), None).unwrap();
+            let mut envs = Envs::new(&set, config, 1, 5, None, sensors).unwrap();
+            let mut out = vec![];
+            for _ in 0..4 {
+                let before = envs.batch.envs[0].true_state().position;
+                let r = envs.step(&[Action::MoveForward]).unwrap()[0]
+                    .unwrap()
+                    .reward;
+                let moved = (envs.batch.envs[0].true_state().position - before).length();
+                out.push((r, moved));
+            }
+            out
+        };
+        let (a, b) = (walk(with), walk(without));
+        let mut walked = 0.0;
+        for ((r_with, moved), (r_without, moved_without)) in a.into_iter().zip(b) {
+            assert_eq!(moved, moved_without, "the same seed moves the same");
+            assert!((r_without - r_with - 0.5 * moved).abs() < 1e-5);
+            walked += moved;
+        }
+        assert!(
+            walked > 0.1,
+            "the agent walked {walked} m: nothing was charged"
+        );
+    }
 
     /// `train.collision_lr_scale` reaches the optimiser for the collision vector alone.
     #[test]
