@@ -51,12 +51,6 @@ pub fn train(cfg: &TrainPolicyConfig, out: &Path) -> Result<TrainState> {
     train_with(cfg, out, comm.as_ref())
 }
 
-/// [`train`] as one worker of `comm` (DD-PPO, `rl::dist`). Worker 0 owns the run folder
-/// `out`; worker r keeps its own checkpoints and log in `out/rank-<r>/`. At the start every
-/// worker takes worker 0's weights, optimiser state and progress; each then steps its own
-/// environments (its own seeds), and the gradients are averaged every minibatch, so the
-/// weights stay the same everywhere (checked at the end). Frames count all workers'.
-///
 /// The training environments' settings from the run's config: the policy camera, and the
 /// training-only success radius and path penalty (evaluation keeps habitat's).
 fn env_config(cfg: &TrainPolicyConfig) -> EnvConfig {
@@ -70,6 +64,12 @@ fn env_config(cfg: &TrainPolicyConfig) -> EnvConfig {
     }
 }
 
+/// [`train`] as one worker of `comm` (DD-PPO, `rl::dist`). Worker 0 owns the run folder
+/// `out`; worker r keeps its own checkpoints and log in `out/rank-<r>/`. At the start every
+/// worker takes worker 0's weights, optimiser state and progress; each then steps its own
+/// environments (its own seeds), and the gradients are averaged every minibatch, so the
+/// weights stay the same everywhere (checked at the end). Frames count all workers'.
+///
 /// Each update: a rollout (`Actors::collect`), its advantages (GAE, bootstrapped from the
 /// critic), the PPO / imitation update, the replay's imitation updates where the phase keeps
 /// one (`Imitation`), a `train.csv` row (`Log`), and a checkpoint every
