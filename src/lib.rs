@@ -5,6 +5,7 @@ pub mod aim;
 pub mod cli;
 pub mod dataset;
 pub mod eval;
+pub mod mapping;
 pub mod nn;
 pub mod ops;
 pub mod overlay;

@@ -1,6 +1,7 @@
 //! Every run config under `configs/` (walked, however many there are) parses, resolves its
 //! `base` chain and round-trips: VO configs everywhere but `configs/policy/`, which holds the
-//! navigation policy's; the shipped weights' full configs under `assets/` still load.
+//! navigation policy's, and `configs/map/`, the map guide's (checked by `uvonav::mapping`'s
+//! tests); the shipped weights' full configs under `assets/` still load.
 
 use std::path::{Path, PathBuf};
 use uvonav::vo::config::{Supervision, VoConfig};
@@ -8,7 +9,7 @@ use uvonav::vo::config::{Supervision, VoConfig};
 fn tomls(dir: &Path, name: &str, out: &mut Vec<PathBuf>) {
     for e in std::fs::read_dir(dir).unwrap() {
         let p = e.unwrap().path();
-        if p.is_dir() && p == root().join("configs/policy") {
+        if p.is_dir() && (p == root().join("configs/policy") || p == root().join("configs/map")) {
             continue;
         }
         if p.is_dir() {

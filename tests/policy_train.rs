@@ -291,6 +291,69 @@ freeze_visual = true
     );
 }
 
+/// A run with the map guide (`[env.map]`, not the paper's design) trains on the guided goal,
+/// records the guide in its `policy.json`, and its folder evaluates with that guide: named
+/// `+map`, the guide's settings in the report.
+#[test]
+fn a_run_with_the_map_guide_records_it_and_evaluates_with_it() {
+    let tmp = tempfile::tempdir().unwrap();
+    let cfg = tmp.path().join("map.toml");
+    let phases = TINY.find("[[phase]]").unwrap();
+    let ppo = TINY.rfind("[[phase]]").unwrap();
+    let text = TINY[..phases].replace("\n[train]", "\n[env.map]\nlookahead_m = 0.75\n\n[train]")
+        + &TINY[ppo..].replace("frames = 320", "frames = 32");
+    std::fs::write(&cfg, text).unwrap();
+    let run = tmp.path().join("run");
+    let out = uvonav()
+        .args(["--quiet", "train-policy", "--config"])
+        .arg(&cfg)
+        .arg("--out")
+        .arg(&run)
+        .output()
+        .unwrap();
+    assert!(
+        out.status.success(),
+        "{}",
+        String::from_utf8_lossy(&out.stderr)
+    );
+    let meta: serde_json::Value =
+        serde_json::from_str(&std::fs::read_to_string(run.join("policy.json")).unwrap()).unwrap();
+    assert_eq!(meta["map"]["lookahead_m"].as_f64(), Some(0.75), "{meta}");
+    let o = tmp.path().join("eval");
+    let out = uvonav()
+        .args(["--quiet", "eval", "--agent"])
+        .arg(&run)
+        .args(["--split", "val", "--limit", "2", "--envs", "2", "--out"])
+        .arg(&o)
+        .output()
+        .unwrap();
+    let stdout = String::from_utf8_lossy(&out.stdout);
+    assert!(
+        out.status.success(),
+        "{}",
+        String::from_utf8_lossy(&out.stderr)
+    );
+    assert!(
+        stdout.starts_with("eval val gps-compass+map: SR "),
+        "{stdout}"
+    );
+    let report: serde_json::Value =
+        serde_json::from_str(&std::fs::read_to_string(o.join("report.json")).unwrap()).unwrap();
+    assert_eq!(
+        report["settings"]["map"]["lookahead_m"].as_f64(),
+        Some(0.75),
+        "{report}"
+    );
+    // `--map-lookahead` without `--map` is refused.
+    let out = uvonav()
+        .args(["--quiet", "eval", "--agent"])
+        .arg(&run)
+        .args(["--map-lookahead", "2"])
+        .output()
+        .unwrap();
+    assert!(!out.status.success());
+}
+
 /// `mpirun -np N uvonav train-policy --config CFG --out RUN` (as root, oversubscribed: CI and
 /// sessions run as root on 2 cores).
 #[cfg(feature = "mpi")]

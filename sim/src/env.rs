@@ -122,6 +122,8 @@ pub struct NavEnv {
     assets: Arc<SceneAssets>,
     config: EnvConfig,
     state: AgentState,
+    /// The true pose the episode started from.
+    start: AgentState,
     goal: Vec3,
     field: GeodesicField,
     measures: EpisodeMeasures,
@@ -173,6 +175,7 @@ impl NavEnv {
             assets,
             config,
             state,
+            start: state,
             goal,
             field,
             proprio,
@@ -198,6 +201,11 @@ impl NavEnv {
     /// labelled baselines): never an input of the VO, the AIM or the policy.
     pub fn true_state(&self) -> AgentState {
         self.state
+    }
+
+    /// The true pose the episode started from; the same restriction as [`true_state`](Self::true_state).
+    pub fn start_state(&self) -> AgentState {
+        self.start
     }
 
     /// ORACLE sensor `pointgoal_with_gps_compass`: the goal relative to the CURRENT true pose.

@@ -6,6 +6,7 @@ use crate::eval::{
     evaluate, Agent, Denoise, EpisodeSet, EvalSettings, ExpertAgent, NoiseSpec, RunOptions,
     Sensors, Summary,
 };
+use crate::mapping::GuideParams;
 use crate::policy::agent::{GoalSource, PolicyAgent};
 use crate::policy::vo_goal::VoGoalSensor;
 use crate::vo::odometry::Odometry;
@@ -92,6 +93,24 @@ pub struct Args {
     /// bits and, rarely, change an action; the reported figures use the default.
     #[arg(long, default_value_t = 8)]
     envs: usize,
+    /// Guide the policy by its own map (NOT the paper's design; `uvonav::mapping`): an
+    /// occupancy grid from its depth frames and its pose (the true one for GPS+compass, the VO's
+    /// for a VO goal), a path to the goal on it, and the policy given the way along that path in
+    /// place of the goal vector. The agent is then named `<agent>+map`.
+    #[arg(long)]
+    map: bool,
+    /// With `--map`: the map guide's settings from a TOML file (`configs/map/`; the keys of
+    /// `uvonav::mapping::GuideParams`); default: `configs/map/default.toml`'s values.
+    #[arg(long, requires = "map")]
+    map_config: Option<PathBuf>,
+    /// With `--map`: how far along the planned path the policy's goal points (metres; overrides
+    /// the config's `lookahead_m`).
+    #[arg(long, requires = "map")]
+    map_lookahead: Option<f32>,
+    /// With `--map`: frames in which a cell must be seen occupied before it is mapped (more for
+    /// noisy depth; overrides the config's `grid.min_frames`).
+    #[arg(long, requires = "map")]
+    map_frames: Option<u16>,
     /// Top-down pictures of the first K episodes.
     #[arg(long, default_value_t = 0)]
     pictures: usize,
@@ -130,6 +149,8 @@ struct MadeAgent {
     vo: Option<String>,
     /// The policy's weights folder (none for the expert).
     weights: Option<String>,
+    /// The map guide's settings, for a policy guided by its map.
+    map: Option<GuideParams>,
 }
 
 /// The agent `a` names.
@@ -137,13 +158,14 @@ fn make_agent(a: &Args) -> Result<MadeAgent> {
     let (dir, default_goal) = match a.agent.as_str() {
         "expert" => {
             anyhow::ensure!(
-                a.goal.is_none(),
-                "--goal applies to a policy, not the expert"
+                a.goal.is_none() && !a.map,
+                "--goal and --map apply to a policy, not the expert"
             );
             return Ok(MadeAgent {
                 agent: Box::new(ExpertAgent::default()),
                 vo: None,
                 weights: None,
+                map: None,
             });
         }
         "oracle" => (
@@ -189,6 +211,12 @@ fn make_agent(a: &Args) -> Result<MadeAgent> {
         "gps-compass"
     };
     let policy = PolicyAgent::load(&dir, base_name, a.deterministic)?;
+    // `--map` guides any policy; one trained with the guide (`policy.json`) keeps its own.
+    let policy = match guide_params(a)? {
+        Some(p) => policy.with_map_guide(p),
+        None => policy,
+    };
+    let map = policy.map_guide().cloned();
     let weights = Some(dir.display().to_string());
     let trained_on_vo = default_goal == GoalArg::Vo && a.agent != "dropin";
     match a.goal.unwrap_or(default_goal) {
@@ -196,12 +224,14 @@ fn make_agent(a: &Args) -> Result<MadeAgent> {
             agent: Box::new(policy),
             vo: None,
             weights,
+            map,
         }),
         // BASELINE: a GPS-free policy handed the true pose's goal.
         GoalArg::GpsCompass => Ok(MadeAgent {
             agent: Box::new(policy.with_goal_source(GoalSource::GpsCompass, "policy+gps-compass")),
             vo: None,
             weights,
+            map,
         }),
         GoalArg::Vo => {
             let vo_file = crate::paths::existing(&vo_weights, "VO weights")?;
@@ -226,9 +256,29 @@ fn make_agent(a: &Args) -> Result<MadeAgent> {
                 agent: Box::new(policy.with_goal_source(GoalSource::Vo(sensor), name)),
                 vo: Some(vo),
                 weights,
+                map,
             })
         }
     }
+}
+
+/// The map guide's settings of `--map` (None without it).
+fn guide_params(a: &Args) -> Result<Option<GuideParams>> {
+    if !a.map {
+        return Ok(None);
+    }
+    let mut p = match &a.map_config {
+        Some(f) => GuideParams::load(f)?,
+        None => GuideParams::default(),
+    };
+    if let Some(l) = a.map_lookahead {
+        p.lookahead_m = l;
+    }
+    if let Some(f) = a.map_frames {
+        p.grid.min_frames = f;
+    }
+    p.check()?;
+    Ok(Some(p))
 }
 
 pub fn run(a: Args) -> Result<()> {
@@ -236,6 +286,7 @@ pub fn run(a: Args) -> Result<()> {
         mut agent,
         vo,
         weights,
+        map,
     } = make_agent(&a)?;
     let sensors = Sensors::new(a.noise, a.denoise)?;
     let split = Split::from(a.split);
@@ -254,6 +305,7 @@ pub fn run(a: Args) -> Result<()> {
         agent: agent.name(),
         weights,
         vo,
+        map,
         noise: a.noise,
         denoise: a.denoise,
         deterministic: a.deterministic,

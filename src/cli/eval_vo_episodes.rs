@@ -144,6 +144,7 @@ pub fn run(o: Options) -> Result<()> {
         agent: format!("{} driving, dead reckoning by {what}", o.driver),
         weights,
         vo: None,
+        map: None,
         noise: o.noise,
         denoise: o.denoise,
         deterministic: true,

@@ -362,6 +362,7 @@ mod tests {
             agent: "x".into(),
             weights: None,
             vo: None,
+            map: None,
             noise: Default::default(),
             denoise: None,
             deterministic: true,

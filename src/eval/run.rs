@@ -29,6 +29,9 @@ pub struct EvalSettings {
     /// The VO a GPS-free agent dead-reckons with (weights and refinement), when it has one.
     #[serde(default, skip_serializing_if = "Option::is_none")]
     pub vo: Option<String>,
+    /// The map guide's settings, for an agent guided by its own map (`--map`).
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub map: Option<crate::mapping::GuideParams>,
     pub noise: super::sensors::NoiseSpec,
     pub denoise: Option<super::sensors::Denoise>,
     pub deterministic: bool,

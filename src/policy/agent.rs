@@ -14,6 +14,9 @@ use super::obs::{
 use super::vo_goal::VoGoalSensor;
 use super::{PolicyNet, RecurrentState};
 use crate::eval::agent::{Agent, Observation};
+use crate::eval::drift::goal_point;
+use crate::mapping::guide::{GuideInput, GuideParams, MapGuide};
+use crate::se2::Pose2;
 use anyhow::{Context, Result};
 use candle_core::{DType, Device};
 use candle_nn::{VarBuilder, VarMap};
@@ -63,6 +66,21 @@ pub fn load_file(
     Ok((vm, net, meta))
 }
 
+/// The camera a policy reads: its depth size and field of view.
+fn camera_of(meta: &PolicyMeta) -> CameraSpec {
+    let mut c = CameraSpec::new(meta.net.depth_width, meta.net.depth_height);
+    c.hfov_deg = meta.hfov_deg;
+    c
+}
+
+/// BASELINE with the true pose: the agent's pose in its episode's start frame, what a
+/// GPS+compass sensor gives (the map guide's pose for the oracle).
+pub fn start_frame_pose(e: &NavEnv) -> Pose2 {
+    let world = |s: sim::agent::AgentState| Pose2::new(s.position.x, s.position.z, s.yaw_rad);
+    let m = world(e.start_state()).relative(&world(e.true_state()));
+    Pose2::new(m.dx, m.dz, m.dyaw)
+}
+
 /// Where the policy's goal input comes from at evaluation.
 pub enum GoalSource {
     /// BASELINE with the true pose: habitat's `pointgoal_with_gps_compass`.
@@ -82,6 +100,9 @@ pub struct PolicyAgent {
     state: Option<RecurrentState>,
     reset: Vec<bool>,
     rngs: Vec<Rng>,
+    /// The map-guided goal (`--map`; not the paper's design): the policy is given the way along
+    /// the agent's own map in place of the goal vector.
+    guide: Option<MapGuide>,
 }
 
 impl PolicyAgent {
@@ -99,6 +120,7 @@ impl PolicyAgent {
                 GoalSource::Vo(Box::new(VoGoalSensor::new(v.odometry()?)))
             }
         };
+        let guide = meta.map.clone().map(|p| MapGuide::new(p, camera_of(&meta)));
         Ok(Self {
             net,
             source,
@@ -109,7 +131,21 @@ impl PolicyAgent {
             state: None,
             reset: vec![],
             rngs: vec![],
+            guide,
         })
+    }
+
+    /// The map guide's settings, when it has one (from `--map` or its `policy.json`).
+    pub fn map_guide(&self) -> Option<&GuideParams> {
+        self.guide.as_ref().map(|g| g.params())
+    }
+
+    /// The same policy guided by its own map (`crate::mapping`): it is then named `<name>+map`.
+    /// The map is built from the policy's depth frames and the pose its goal source gives (the
+    /// true one for GPS+compass, the VO's dead reckoning for a VO goal).
+    pub fn with_map_guide(mut self, params: GuideParams) -> Self {
+        self.guide = Some(MapGuide::new(params, self.camera()));
+        self
     }
 
     /// The same policy with its goal input from `source` (e.g. the VO's for a policy trained
@@ -131,13 +167,14 @@ impl PolicyAgent {
 
 impl Agent for PolicyAgent {
     fn name(&self) -> String {
-        self.name.clone()
+        match self.guide {
+            Some(_) => format!("{}+map", self.name),
+            None => self.name.clone(),
+        }
     }
 
     fn camera(&self) -> CameraSpec {
-        let mut c = CameraSpec::new(self.meta.net.depth_width, self.meta.net.depth_height);
-        c.hfov_deg = self.meta.hfov_deg;
-        c
+        camera_of(&self.meta)
     }
 
     /// The policy reads depth alone.
@@ -163,6 +200,9 @@ impl Agent for PolicyAgent {
         self.grow(slot + 1);
         self.reset[slot] = true;
         self.rngs[slot] = Rng::derive(seed, 0xac7);
+        if let Some(g) = &mut self.guide {
+            g.reset(slot);
+        }
         if let GoalSource::Vo(vo) = &mut self.source {
             vo.reset(slot);
         }
@@ -206,6 +246,27 @@ impl Agent for PolicyAgent {
                 vo.goals(&frames, &props, active)?
             }
         };
+        let polar = match self.guide.as_mut() {
+            None => polar,
+            Some(guide) => {
+                // The pose in the start frame: the true one (GPS+compass) or the VO's.
+                let poses: Vec<Pose2> = match &self.source {
+                    GoalSource::GpsCompass => {
+                        let envs = envs.context("the GPS+compass oracle needs the true pose")?;
+                        envs.iter().take(n).map(start_frame_pose).collect()
+                    }
+                    GoalSource::Vo(vo) => (0..n).map(|i| vo.pose(i)).collect(),
+                };
+                let inputs: Vec<GuideInput> = (0..n)
+                    .map(|i| GuideInput {
+                        pose: poses[i],
+                        goal: goal_point(props[i].pointgoal),
+                        depth_m: obs[i].depth_m,
+                    })
+                    .collect();
+                guide.goals(&inputs, active)
+            }
+        };
         for (i, o) in obs.iter().enumerate() {
             normalise_depth(o.depth_m, cam.width, &mut depth[i * px..(i + 1) * px]);
             goal[i * 3..i * 3 + 3].copy_from_slice(&goal_features(polar[i]));
@@ -236,7 +297,8 @@ impl Agent for PolicyAgent {
             }
             let u = self.rngs[i].uniform();
             let (a, _) = choose(&logits[i], self.deterministic, u);
-            actions.push(Action::from_id(a as u8).expect("an action id"));
+            let turn = self.guide.as_ref().and_then(|g| g.turn(polar[i]));
+            actions.push(turn.unwrap_or(Action::from_id(a as u8).expect("an action id")));
         }
         Ok(actions)
     }
@@ -291,12 +353,24 @@ mod tests {
     fn the_drop_in_agent_runs_on_the_vo_without_the_true_pose() {
         let root = Path::new(env!("CARGO_MANIFEST_DIR"));
         // With the walls' heading and one refinement iteration: the pinned path runs too.
-        let vo = Odometry::load(&root.join("assets/vo/cpu/model.safetensors"), 1)
-            .unwrap()
-            .with_heading(Some(crate::vo::heading::HeadingConfig::default()));
-        let policy = PolicyAgent::load(&root.join("assets/policy/oracle-cpu"), "oracle", true)
-            .unwrap()
-            .with_goal_source(GoalSource::Vo(Box::new(VoGoalSensor::new(vo))), "dropin");
+        // Without and with the map guide, which then maps with the VO's pose.
+        for map in [false, true] {
+            let vo = Odometry::load(&root.join("assets/vo/cpu/model.safetensors"), 1)
+                .unwrap()
+                .with_heading(Some(crate::vo::heading::HeadingConfig::default()));
+            let mut policy =
+                PolicyAgent::load(&root.join("assets/policy/oracle-cpu"), "oracle", true)
+                    .unwrap()
+                    .with_goal_source(GoalSource::Vo(Box::new(VoGoalSensor::new(vo))), "dropin");
+            if map {
+                policy = policy.with_map_guide(GuideParams::default());
+                assert_eq!(policy.name(), "dropin+map");
+            }
+            drop_in_runs_without_the_true_pose(policy);
+        }
+    }
+
+    fn drop_in_runs_without_the_true_pose(policy: PolicyAgent) {
         assert!(!policy.privileged());
         let eps = split_episodes(Split::Val, 2, 0, Some(1)).unwrap();
         let set = EpisodeSet::new(eps, false, "val").unwrap();
@@ -307,6 +381,7 @@ mod tests {
             agent: "dropin".into(),
             weights: None,
             vo: Some("shipped, 1 iteration, walls".into()),
+            map: None,
             noise: Default::default(),
             denoise: None,
             deterministic: true,

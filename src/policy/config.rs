@@ -93,6 +93,11 @@ pub struct EnvSection {
     /// agents meet their noise in training. Each environment draws its own noise stream.
     #[serde(default, skip_serializing_if = "Option::is_none")]
     pub noise: Option<String>,
+    /// The map guide (NOT the paper's design: `crate::mapping`): with it the policy's goal input
+    /// is the way along the agent's own map, in training and (recorded in `policy.json`) at
+    /// evaluation.
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub map: Option<crate::mapping::GuideParams>,
 }
 
 impl EnvSection {
@@ -342,6 +347,9 @@ pub struct PolicyMeta {
     /// The VO a GPS-free policy was trained with.
     #[serde(default, skip_serializing_if = "Option::is_none")]
     pub vo: Option<VoSection>,
+    /// The map guide it was trained with (`[env.map]`), which its evaluation then uses too.
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub map: Option<crate::mapping::GuideParams>,
 }
 
 impl PolicyMeta {

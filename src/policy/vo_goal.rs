@@ -69,6 +69,11 @@ impl DeadReckonedGoal {
     pub fn yaw(&self) -> f32 {
         sim::agent::wrap_angle(self.pose.yaw)
     }
+
+    /// The dead-reckoned pose in the start frame.
+    pub fn pose(&self) -> Pose2 {
+        self.pose
+    }
 }
 
 /// The VO goal sensor of a batch of slots.
@@ -99,6 +104,13 @@ impl VoGoalSensor {
     /// The yaw the VO integrated in `slot` since its episode's start.
     pub fn yaw(&self, slot: usize) -> f32 {
         self.slots.get(slot).map_or(0.0, |s| s.goal.yaw())
+    }
+
+    /// The pose the VO dead-reckoned in `slot` since its episode's start (start frame).
+    pub fn pose(&self, slot: usize) -> Pose2 {
+        self.slots
+            .get(slot)
+            .map_or_else(Pose2::default, |s| s.goal.pose())
     }
 
     /// A new episode starts in `slot`.

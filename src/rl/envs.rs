@@ -3,8 +3,11 @@
 //! run's sensor noise on their frames (`[env] noise`), and the policy's (and the AIM's) inputs
 //! read out of them for the goal sensor of the run.
 
+use crate::eval::drift::goal_point;
 use crate::eval::episodes::EpisodeSet;
 use crate::eval::Sensors;
+use crate::mapping::guide::{GuideInput, GuideParams, MapGuide};
+use crate::policy::agent::start_frame_pose;
 use crate::policy::config::GoalSensor;
 use crate::policy::obs::{
     action_id, goal_features, normalise_depth, ExtraRows, ExtraTensors, StepTensors,
@@ -32,6 +35,12 @@ pub(super) struct Envs<'a> {
     /// from it (rho, phi), updated once per step from the VO camera's view.
     pub(super) vo: Option<VoGoalSensor>,
     pub(super) vo_goal: Vec<[f32; 2]>,
+    /// The map guide (`[env.map]`, not the paper's design: `crate::mapping`) and each
+    /// environment's guided goal from it, which then is the policy's goal input; the pose it
+    /// maps with is the goal sensor's (the true one relative to the start for GPS+compass, the
+    /// VO's dead reckoning for a VO goal).
+    guide: Option<MapGuide>,
+    guide_goal: Vec<[f32; 2]>,
     /// The sensor noise on every frame (clean: none), and each environment's noise streams
     /// (the main camera's, then each extra view's), drawn afresh with each episode.
     sensors: Sensors,
@@ -65,6 +74,8 @@ impl<'a> Envs<'a> {
             started,
             vo,
             vo_goal: vec![[0.0; 2]; n],
+            guide: None,
+            guide_goal: vec![[0.0; 2]; n],
             sensors,
             noise_rngs: vec![],
         };
@@ -123,7 +134,51 @@ impl<'a> Envs<'a> {
             self.corrupt(i);
         }
         self.update_vo_goals(&vec![true; actions.len()])?;
+        self.update_guide_goals(&vec![true; actions.len()]);
         Ok(outs)
+    }
+
+    /// The same environments with the map guide `params` (None: without), every environment's
+    /// map starting from its current frame.
+    pub(super) fn with_map_guide(mut self, params: Option<GuideParams>) -> Self {
+        let n = self.batch.envs.len();
+        self.guide = params.map(|p| MapGuide::new(p, self.config.camera.clone()));
+        if let Some(g) = &mut self.guide {
+            for i in 0..n {
+                g.reset(i);
+            }
+        }
+        self.update_guide_goals(&vec![true; n]);
+        self
+    }
+
+    /// Maps the latest frames of the environments `active` and plans their guided goals.
+    fn update_guide_goals(&mut self, active: &[bool]) {
+        let Some(guide) = &mut self.guide else {
+            return;
+        };
+        let px = self.config.camera.width * self.config.camera.height;
+        let inputs: Vec<GuideInput> = self
+            .batch
+            .envs
+            .iter()
+            .enumerate()
+            .map(|(i, e)| GuideInput {
+                pose: match &self.vo {
+                    Some(vo) => vo.pose(i),
+                    // BASELINE with the true pose (the oracle being trained).
+                    None => start_frame_pose(e),
+                },
+                goal: goal_point(e.proprio().pointgoal),
+                depth_m: &self.batch.depth_m[i * px..(i + 1) * px],
+            })
+            .collect();
+        let goals = guide.goals(&inputs, active);
+        for (i, g) in goals.into_iter().enumerate() {
+            if active[i] {
+                self.guide_goal[i] = g;
+            }
+        }
     }
 
     /// Moves the VO goal of the environments `active` on by their latest frames (a first frame
@@ -182,10 +237,14 @@ impl<'a> Envs<'a> {
         self.batch.replace(i, env);
         self.corrupt(i);
         self.reward_sum[i] = 0.0;
+        let only: Vec<bool> = (0..self.batch.envs.len()).map(|k| k == i).collect();
         if let Some(vo) = &mut self.vo {
             vo.reset(i);
-            let only: Vec<bool> = (0..self.batch.envs.len()).map(|k| k == i).collect();
             self.update_vo_goals(&only)?;
+        }
+        if let Some(g) = &mut self.guide {
+            g.reset(i);
+            self.update_guide_goals(&only);
         }
         Ok(())
     }
@@ -193,6 +252,9 @@ impl<'a> Envs<'a> {
 
 /// The goal input of environment `i` for the run's goal sensor.
 pub(super) fn goal_of(sensor: GoalSensor, envs: &Envs, i: usize) -> [f32; 3] {
+    if envs.guide.is_some() {
+        return goal_features(envs.guide_goal[i]);
+    }
     match sensor {
         // BASELINE with the true pose (the oracle being trained).
         GoalSensor::GpsCompass => {
@@ -316,5 +378,56 @@ mod tests {
             before,
             "fresh streams"
         );
+    }
+
+    /// With the map guide the policy's goal input is the guided goal: never nearer than the
+    /// straight line to the goal (its distance is the planned path's), and not the goal vector
+    /// itself, whose direction the grid's path differs from by a little at least.
+    #[test]
+    fn with_the_map_guide_the_goal_input_is_the_way_along_the_map() {
+        let eps = split_episodes(Split::Val, 2, 5, Some(1)).unwrap();
+        let set = EpisodeSet::new(eps, false, "val").unwrap();
+        let config = EnvConfig {
+            camera: CameraSpec::new(32, 18),
+            ..EnvConfig::default()
+        };
+        let sensors = Sensors::new(Default::default(), None).unwrap();
+        let mut envs = Envs::new(&set, config, 2, 7, None, sensors)
+            .unwrap()
+            .with_map_guide(Some(GuideParams::default()));
+        let mut differs = 0;
+        for step in 0..12 {
+            for i in 0..2 {
+                let guided = goal_of(GoalSensor::GpsCompass, &envs, i);
+                let direct = goal_features(envs.batch.envs[i].oracle_pointgoal_with_gps_compass());
+                assert!(
+                    guided[0] >= direct[0] - 1e-4,
+                    "step {step}: {guided:?} {direct:?}"
+                );
+                let dot = guided[1] * direct[1] + guided[2] * direct[2];
+                if dot < 0.9999 {
+                    differs += 1;
+                }
+            }
+            let a = [Action::MoveForward, Action::TurnLeft][step % 2];
+            envs.step(&[a, a]).unwrap();
+        }
+        assert!(differs > 0, "the guided goal is in use");
+        // A restarted environment starts a fresh map: its first guided goal is as a fresh
+        // guide gives it.
+        envs.restart(0).unwrap();
+        let mut fresh = MapGuide::new(GuideParams::default(), envs.config.camera.clone());
+        fresh.reset(0);
+        let px = envs.config.camera.width * envs.config.camera.height;
+        let e = &envs.batch.envs[0];
+        let want = fresh.goals(
+            &[GuideInput {
+                pose: start_frame_pose(e),
+                goal: goal_point(e.proprio().pointgoal),
+                depth_m: &envs.batch.depth_m[..px],
+            }],
+            &[true],
+        )[0];
+        assert_eq!(envs.guide_goal[0], want);
     }
 }

@@ -103,6 +103,7 @@ pub fn train_with(cfg: &TrainPolicyConfig, out: &Path, comm: &dyn Comm) -> Resul
         hfov_deg: cfg.env.hfov_deg,
         frames: init_frames(cfg),
         vo: cfg.train.vo.clone(),
+        map: cfg.env.map.clone(),
     };
     let (mut model, mut state) = Model::open(cfg, &folder, resumed, &dev)?;
     if workers > 1 {
@@ -146,7 +147,8 @@ pub fn train_with(cfg: &TrainPolicyConfig, out: &Path, comm: &dyn Comm) -> Resul
         salt(Rng::derive(cfg.train.seed, 0x7a11 + state.updates).next_u64()),
         goal_vo(cfg)?,
         sensors,
-    )?;
+    )?
+    .with_map_guide(cfg.env.map.clone());
     let mut actors = Actors {
         envs,
         expert: ShortestPathFollower::default(),
