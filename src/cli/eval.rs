@@ -21,7 +21,9 @@ pub struct Args {
     /// `gps-free` (the shipped GPS-free agent: the oracle fine-tuned with the VO's goal and the
     /// AIM), `dropin` (GPS-free: the Table II runs' GPS+compass policy, the oracle until
     /// 2026-12-24, with the VO's dead-reckoned goal, not fine-tuned: the paper's drop-in agent),
-    /// `oracle` (BASELINE with the true pose: the shipped GPS+compass policy), `expert`
+    /// `oracle` (BASELINE with the true pose: the shipped GPS+compass policy), `oracle-map`
+    /// (BASELINE with the true pose, NOT the paper's design: the GPS+compass policy trained with
+    /// the map guide, guided by its map), `expert`
     /// (BASELINE with the true pose: the shortest-path follower under the same actuation noise,
     /// the ceiling for any policy) or a policy weights folder.
     #[arg(long, default_value = "gps-free")]
@@ -122,6 +124,9 @@ pub struct Args {
 /// The shipped GPS+compass oracle's weights folder (`--agent oracle`): run 7, trained last with
 /// success only within 0.2 m.
 pub const ORACLE_WEIGHTS: &str = "assets/policy/oracle-cpu-tight";
+/// The GPS+compass policy trained with the map guide (`--agent oracle-map`; run 19 of the
+/// oracle, `configs/policy/oracle-cpu-map.toml`): a labelled baseline beyond the paper's design.
+pub const ORACLE_MAP_WEIGHTS: &str = "assets/policy/oracle-cpu-map";
 /// The GPS+compass policy of `--agent dropin` (the paper's drop-in agent: that policy on the
 /// VO's goal, not fine-tuned): the oracle until 2026-12-24, which every Table II run (the
 /// drop-in rows and the fine-tuning runs) started from. The shipped GPS-free agent starts from
@@ -172,6 +177,13 @@ fn make_agent(a: &Args) -> Result<MadeAgent> {
             crate::paths::existing(std::path::Path::new(ORACLE_WEIGHTS), "oracle weights")?,
             Some(GoalArg::GpsCompass),
         ),
+        "oracle-map" => (
+            crate::paths::existing(
+                std::path::Path::new(ORACLE_MAP_WEIGHTS),
+                "oracle-map weights",
+            )?,
+            Some(GoalArg::GpsCompass),
+        ),
         "dropin" => (
             crate::paths::existing(std::path::Path::new(DROPIN_WEIGHTS), "drop-in weights")?,
             Some(GoalArg::Vo),
@@ -184,7 +196,7 @@ fn make_agent(a: &Args) -> Result<MadeAgent> {
             let dir = crate::paths::existing(std::path::Path::new(folder), "policy weights folder")
                 .with_context(|| {
                     format!(
-                        "--agent {folder}: not `gps-free`, `dropin`, `oracle`, `expert` or a folder"
+                        "--agent {folder}: not `gps-free`, `dropin`, `oracle`, `oracle-map`, `expert` or a folder"
                     )
                 })?;
             (dir, None)
@@ -205,7 +217,7 @@ fn make_agent(a: &Args) -> Result<MadeAgent> {
     };
     // `oracle` is the shipped GPS+compass baseline; another folder trained on the true pose is
     // named for its goal sensor, so an evaluation line never passes it off as the shipped one.
-    let base_name = if a.agent == "oracle" || a.agent == "dropin" {
+    let base_name = if ["oracle", "oracle-map", "dropin"].contains(&a.agent.as_str()) {
         "oracle"
     } else {
         "gps-compass"
