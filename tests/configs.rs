@@ -121,8 +121,8 @@ fn every_policy_config_loads_and_round_trips() {
 }
 
 /// Training's success radius, DD-PPO's `sync_frac`, the collision vector's learning-rate factor,
-/// the training noise and the path penalty: the standard defaults, the experiments' values, and
-/// clear refusals out of range.
+/// the training noise, the path penalty and the map guide: the standard defaults, the
+/// experiments' values, and clear refusals out of range.
 #[test]
 fn policy_configs_check_the_success_radius_and_sync_frac() {
     use uvonav::policy::config::TrainPolicyConfig;
@@ -192,6 +192,17 @@ fn policy_configs_check_the_success_radius_and_sync_frac() {
     );
     assert!(
         e.contains("env.path_penalty_per_m must be finite and at least 0"),
+        "{e}"
+    );
+    // The map guide: only where a run asks, and checked as `eval --map-config` checks it.
+    assert_eq!(tight.env.map, None);
+    let guided = TrainPolicyConfig::load(&dir.join("oracle-cpu-map.toml")).unwrap();
+    assert_eq!(guided.env.map, Some(Default::default()));
+    let p = tmp.path().join("c.toml");
+    std::fs::write(&p, format!("{text}\n[env.map]\nlookahead_m = -1.0\n")).unwrap();
+    let e = format!("{:#}", TrainPolicyConfig::load(&p).unwrap_err());
+    assert!(
+        e.contains("[env.map]: lookahead_m must be a positive"),
         "{e}"
     );
 }

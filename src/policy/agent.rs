@@ -6,6 +6,10 @@
 //! the VO's dead reckoning ([`GoalSource::Vo`], GPS-free: the agent is then not privileged and
 //! the evaluation never hands it the environments). A policy trained with GPS+compass and run
 //! with the VO's goal is the paper's drop-in agent (Table II, without fine-tuning).
+//!
+//! With the map guide (`--map`, or a `policy.json` trained with one; not the paper's design)
+//! the policy reads the way along its own map instead (`crate::mapping`), built with the same
+//! source's pose: the true one for GPS+compass, the VO's dead reckoning otherwise.
 
 use super::config::{GoalSensor, PolicyMeta};
 use super::obs::{

@@ -263,6 +263,9 @@ impl TrainPolicyConfig {
             self.net.aim.is_none() || self.phase.iter().all(|p| p.replay.is_none()),
             "[phase.replay] does not keep the AIM's inputs: not with an AIM"
         );
+        if let Some(map) = &self.env.map {
+            map.check().context("[env.map]")?;
+        }
         match (self.train.goal_sensor, &self.train.vo) {
             (GoalSensor::Vo, None) => {
                 anyhow::bail!("goal_sensor = \"vo\" needs a [train.vo] section")
