@@ -80,7 +80,7 @@ fn estimator_frame<'o>(o: &Observation<'o>, own_view: bool) -> (&'o [u8], &'o [f
 }
 
 /// The floor-plane pose of a simulator state.
-fn pose_of(s: &AgentState) -> Pose2 {
+pub fn pose_of(s: &AgentState) -> Pose2 {
     Pose2::new(s.position.x, s.position.z, s.yaw_rad)
 }
 

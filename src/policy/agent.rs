@@ -18,7 +18,7 @@ use super::obs::{
 use super::vo_goal::VoGoalSensor;
 use super::{PolicyNet, RecurrentState};
 use crate::eval::agent::{Agent, Observation};
-use crate::eval::drift::goal_point;
+use crate::eval::drift::{goal_point, pose_of};
 use crate::mapping::guide::{GuideInput, GuideParams, MapGuide};
 use crate::se2::Pose2;
 use anyhow::{Context, Result};
@@ -80,8 +80,7 @@ fn camera_of(meta: &PolicyMeta) -> CameraSpec {
 /// BASELINE with the true pose: the agent's pose in its episode's start frame, what a
 /// GPS+compass sensor gives (the map guide's pose for the oracle).
 pub fn start_frame_pose(e: &NavEnv) -> Pose2 {
-    let world = |s: sim::agent::AgentState| Pose2::new(s.position.x, s.position.z, s.yaw_rad);
-    let m = world(e.start_state()).relative(&world(e.true_state()));
+    let m = pose_of(&e.start_state()).relative(&pose_of(&e.true_state()));
     Pose2::new(m.dx, m.dz, m.dyaw)
 }
 
